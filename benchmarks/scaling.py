@@ -50,10 +50,15 @@ def measure(n: int, args) -> None:
 
     job = config.resolve(
         args.preset,
-        overrides=[*args.override, f"lifetimes_per_learner={args.per_learner}", f"num_lifetimes={n * args.per_learner}"],
+        overrides=[
+            *args.override,
+            f"lifetimes_per_learner={args.per_learner}",
+            f"num_lifetimes={n * args.per_learner}",
+            f"num_scorers={args.scorers}",
+        ],
         flags={"num_learners": n},
     )
-    engine = RayEngine(job, num_scorers=args.scorers)
+    engine = RayEngine(job)
     try:
         engine.start(trainer_for(job.global_core()).init())
         for _ in range(args.warmup):

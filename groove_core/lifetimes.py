@@ -16,6 +16,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from groove_core.lpg import meta
@@ -38,10 +39,18 @@ def _fresh_agents(keys, levels, env, agent, rule, cfg):
     return jax.vmap(lambda k, lv: meta.init_agent_state(k, env, agent, rule, lv, cfg))(keys, levels)
 
 
-def _lengths(levels, num_inner_updates: int) -> jax.Array:
-    # A meta-step advances K updates at a time, so a lifetime lasts a whole number of them.
+def lifetime_lengths(lifetime, num_inner_updates: int):
+    """Agent updates a lifetime lasts on levels whose ``lifetime`` field is given: that
+    rounded up to a whole number of meta-steps (a meta-step advances K updates), at least
+    one. numpy in, numpy out (the coordinator's host-side copy of the lifetimes); JAX
+    arrays otherwise."""
+    xp = np if isinstance(lifetime, np.ndarray) else jnp
     k = num_inner_updates
-    return jnp.maximum((levels.lifetime + k - 1) // k, 1) * k
+    return xp.maximum((lifetime + k - 1) // k, 1) * k
+
+
+def _lengths(levels, num_inner_updates: int) -> jax.Array:
+    return lifetime_lengths(levels.lifetime, num_inner_updates)
 
 
 def init(key, levels, level_ids, env, agent, rule, cfg: meta.MetaConfig, stagger: bool = True) -> Lifetimes:
@@ -78,19 +87,25 @@ def advance(eta, lifetimes: Lifetimes, key, env, agent, rule, cfg: meta.MetaConf
     return grad, lifetimes, metrics, age >= lifetimes.length
 
 
-def restart(key, lifetimes: Lifetimes, ended, new_levels, new_ids, env, agent, rule, cfg) -> Lifetimes:
-    """Replace ended lifetimes ([L] mask) with fresh agents on ``new_levels`` ([L, ...];
-    rows where ``ended`` is False are ignored)."""
-    fresh = _fresh_agents(jax.random.split(key, lifetimes.size), new_levels, env, agent, rule, cfg)
+def restart(key, lifetimes: Lifetimes, rows, valid, new_levels, new_ids, env, agent, rule, cfg) -> Lifetimes:
+    """Restart the lifetimes at ``rows`` (int [P], a padded list: only entries where
+    ``valid`` (bool [P]) is True count) with fresh agents on ``new_levels`` / ``new_ids``
+    ([P, ...], entry j for row ``rows[j]``). Row r's fresh agent is drawn from entry r of
+    ``split(key, L)`` whichever rows restart with it, so a learner holding a slice of the
+    rows draws the same agent from the same key; only the P restarted rows are
+    initialised."""
+    keys = jax.random.split(key, lifetimes.size)[rows]
+    fresh = _fresh_agents(keys, new_levels, env, agent, rule, cfg)
+    # Padding entries write out of range, which mode="drop" turns into no-ops.
+    at = jnp.where(valid, rows, lifetimes.size)
 
-    def pick(new, old):
-        mask = ended.reshape(ended.shape + (1,) * (new.ndim - 1))
-        return jnp.where(mask, new, old)
+    def put(old, new):
+        return old.at[at].set(new.astype(old.dtype), mode="drop")
 
     return Lifetimes(
-        agents=jax.tree.map(pick, fresh, lifetimes.agents),
-        levels=jax.tree.map(pick, new_levels, lifetimes.levels),
-        level_ids=jnp.where(ended, new_ids.astype(jnp.int32), lifetimes.level_ids),
-        age=jnp.where(ended, 0, lifetimes.age),
-        length=jnp.where(ended, _lengths(new_levels, cfg.num_inner_updates), lifetimes.length),
+        agents=jax.tree.map(put, lifetimes.agents, fresh),
+        levels=jax.tree.map(put, lifetimes.levels, new_levels),
+        level_ids=put(lifetimes.level_ids, new_ids),
+        age=put(lifetimes.age, jnp.zeros_like(new_ids)),
+        length=put(lifetimes.length, _lengths(new_levels, cfg.num_inner_updates)),
     )

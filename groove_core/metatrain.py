@@ -158,10 +158,11 @@ class MetaTrainer:
         self._report = jax.jit(self.sampler.report_batch)
         self._prune = jax.jit(antagonist_cache.prune)
         self._restart = jax.jit(
-            lambda k, life, ended, levels, ids: lt.restart(
-                k, life, ended, levels, ids, self.env, self.agent, self.rule, cfg.meta
+            lambda k, life, rows, valid, levels, ids: lt.restart(
+                k, life, rows, valid, levels, ids, self.env, self.agent, self.rule, cfg.meta
             )
         )
+        self._curriculum = jax.jit(self._curriculum_impl)
 
     # -- pure pieces ---------------------------------------------------------------------
 
@@ -204,6 +205,21 @@ class MetaTrainer:
 
     def _sample_impl(self, key, buffer, active):
         return self.sampler.sample_levels(key, buffer, self.generate, active.shape[0], active)
+
+    def _curriculum_impl(self, key, buffer, levels, ids, valid, final, optimal, antagonist, pvl, l1, draw):
+        # Score the ended lifetimes (padded [P]; rows not ``valid`` are ignored by the
+        # report), report them, then draw a level for each ``draw`` row of the padded
+        # list of restarting rows [P']: one compiled call per pair of bucket sizes.
+        outcome = scores.LifetimeOutcome(
+            agent_return=final, antagonist_return=antagonist, optimal_return=optimal,
+            positive_value_loss=pvl, l1_value_loss=l1,
+        )
+        level_scores = self.score_fn.fn(outcome).astype(jnp.float32)
+        buffer, _ = self.sampler.report_batch(buffer, levels, level_scores, ids, valid)
+        buffer, new_levels, replayed, _, new_ids = self.sampler.sample_levels(
+            key, buffer, self.generate, draw.shape[0], draw
+        )
+        return buffer, level_scores, new_levels, replayed, new_ids
 
     # -- host-side orchestration ---------------------------------------------------------
 
@@ -277,18 +293,28 @@ class MetaTrainer:
         out = self._evaluate(key, agents, levels)
         return tuple(np.asarray(x)[:num] for x in out)
 
-    def score_ended(self, final, optimal, antagonist, count, pvl, l1):
-        """Scores of ended lifetimes ([n] arrays; ``count`` = antagonist seeds cached)."""
-        if self.needs_antagonist and not (np.asarray(count) > 0).all():
+    def score_report_sample(self, key, buffer, levels, ids, valid, final, optimal, antagonist, count, pvl, l1, draw):
+        """The curriculum half of a meta-step. Scores the n ended lifetimes (the ``valid``
+        rows of the padded ``levels``/``ids`` [P]; their returns, cached antagonist
+        returns with ``count`` = seeds cached, and value-loss statistics, [n] each),
+        reports them to the buffer, then draws a level, replayed or fresh, for each
+        ``draw`` entry ([P'] bool) of the padded list of rows that restart — only for
+        those: a step draws as many levels as lifetimes end, not one per lifetime.
+        Returns ``(buffer, scores [n], new_levels [P'], replayed [P'], new_ids [P'])``."""
+        count = np.asarray(count)
+        if self.needs_antagonist and not (count > 0).all():
             raise RuntimeError("antagonist return missing for an ended lifetime's level")
-        outcome = scores.LifetimeOutcome(
-            agent_return=jnp.asarray(final),
-            antagonist_return=jnp.asarray(np.where(np.asarray(count) > 0, antagonist, np.nan), jnp.float32),
-            optimal_return=jnp.asarray(optimal),
-            positive_value_loss=jnp.asarray(pvl),
-            l1_value_loss=jnp.asarray(l1),
+        valid = np.asarray(valid)
+
+        def pad(x):
+            return jnp.asarray(pad_to(np.asarray(x, np.float32), valid))
+
+        ant = np.where(count > 0, np.asarray(antagonist, np.float32), np.nan)
+        buffer, level_scores, new_levels, replayed, new_ids = self._curriculum(
+            key, buffer, levels, jnp.asarray(ids), jnp.asarray(valid),
+            pad(final), pad(optimal), pad(ant), pad(pvl), pad(l1), jnp.asarray(draw),
         )
-        return np.asarray(self.score_fn.fn(outcome))
+        return buffer, np.asarray(level_scores)[valid], new_levels, np.asarray(replayed), np.asarray(new_ids)
 
     def ended_metrics(self, final, rand, optimal, antagonist, count, level_scores, replayed) -> dict:
         """Host-side metrics of the lifetimes that ended this step ([n] arrays)."""
@@ -302,16 +328,6 @@ class MetaTrainer:
             "lifetime/score": float(level_scores.mean()),
             "buffer/replay_fraction": float(np.mean(replayed)),
         }
-
-    def report_and_sample(self, key, buffer, levels, level_scores, ids, valid, ended):
-        """Report a padded batch of ended levels (``valid`` rows) with their scores, then
-        draw a level for every ``ended`` row ([L] bool, replayed or fresh):
-        ``(buffer, new_levels [L], replayed [L], new_ids [L])``."""
-        buffer, _ = self._report(
-            buffer, levels, jnp.asarray(level_scores, jnp.float32), jnp.asarray(ids), jnp.asarray(valid)
-        )
-        buffer, new_levels, replayed, _, new_ids = self._sample(key, buffer, jnp.asarray(ended))
-        return buffer, new_levels, replayed, new_ids
 
     def refresh_cache(self, key, cache, buffer_ids, live_ids, new_levels, new_ids, fresh):
         """Forget antagonists of levels neither stored nor in flight (so the cache's LRU
@@ -342,17 +358,16 @@ class MetaTrainer:
                 k_eval, _take(life.agents, padded), _take(life.levels, padded), num_ended
             )
             ant, count = (np.asarray(x) for x in antagonist_cache.lookup(cache, life.level_ids[idx]))
-            level_scores = self.score_ended(
-                final, opt, ant, count, np.asarray(metrics["pvl"])[idx], np.asarray(metrics["l1_value_loss"])[idx]
+            # The ended rows are the rows that restart: one padded list serves both.
+            buffer, level_scores, new_levels, replayed, new_ids = self.score_report_sample(
+                k_levels, buffer, _take(life.levels, padded), life.level_ids[padded], valid,
+                final, opt, ant, count, np.asarray(metrics["pvl"])[idx], np.asarray(metrics["l1_value_loss"])[idx],
+                valid,
             )
-            buffer, new_levels, replayed, new_ids = self.report_and_sample(
-                k_levels, buffer, _take(life.levels, padded), pad_to(level_scores, valid),
-                life.level_ids[padded], valid, ended_np,
-            )
-            fresh = ended_np & ~np.asarray(replayed)
-            life = self._restart(k_restart, life, ended, new_levels, new_ids)
+            fresh = valid & ~replayed
+            life = self._restart(k_restart, life, jnp.asarray(padded), jnp.asarray(valid), new_levels, new_ids)
             cache = self.refresh_cache(k_ant, cache, buffer.ids, life.level_ids, new_levels, new_ids, fresh)
-            out.update(self.ended_metrics(final, rand, opt, ant, count, level_scores, np.asarray(replayed)[idx]))
+            out.update(self.ended_metrics(final, rand, opt, ant, count, level_scores, replayed[valid]))
         out["lifetime/ended"] = num_ended
         out.update(self.buffer_metrics(buffer))
         state = MetaTrainState(

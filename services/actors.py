@@ -201,31 +201,22 @@ class LevelBufferWorker:
     def lookup(self, ids):
         return self.book.lookup(ids)
 
-    def report_and_sample(self, key, levels, scores, ids, valid, ended):
-        """Store the padded batch of ended levels with their scores, then draw a level
-        for every ``ended`` row ([L] bool): ``(new_levels [L], replayed [L], new_ids [L])``."""
-        self.buffer, new_levels, replayed, new_ids = self.trainer.report_and_sample(
-            key, self.buffer, levels, scores, ids, valid, ended
-        )
-        return jax.device_get((new_levels, replayed, new_ids))
-
-    def score_report_sample(self, key, levels, ids, valid, ended, final, optimal, pvl, l1):
+    def score_report_sample(self, key, levels, ids, valid, draw, final, optimal, pvl, l1):
         """One call for the curriculum half of a step: score the ended lifetimes (the
         ``valid`` rows of the padded ``levels``/``ids``; their returns and value-loss
         statistics [n]) against the cached antagonist returns — waiting only for a
-        score not in yet — report them, and draw a level for every ``ended`` row ([L]).
-        Returns ``(new_levels, replayed, new_ids, stats, antagonist [n], count [n], scores [n])``."""
-        from groove_core.metatrain import pad_to
-
+        score not in yet — report them, and draw a level for each ``draw`` entry of the
+        padded list of restarting rows ([P'] bool). Returns ``(new_levels [P'],
+        replayed [P'], new_ids [P'], stats, antagonist [n], count [n], scores [n])``."""
         valid = np.asarray(valid)
         if valid.any():
             ant, count = self.book.lookup(np.asarray(ids)[valid])
-            scores = np.asarray(self.trainer.score_ended(final, optimal, ant, count, pvl, l1))
         else:
-            ant, count, scores = np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.float32)
-        padded = pad_to(scores, valid).astype(np.float32)
-        new_levels, replayed, new_ids = self.report_and_sample(key, levels, padded, ids, valid, ended)
-        return new_levels, replayed, new_ids, self.stats(), ant, count, scores
+            ant, count = np.zeros(0, np.float32), np.ones(0, np.int32)
+        self.buffer, level_scores, new_levels, replayed, new_ids = self.trainer.score_report_sample(
+            key, self.buffer, levels, ids, valid, final, optimal, ant, count, pvl, l1, draw
+        )
+        return (*jax.device_get((new_levels, replayed, new_ids)), self.stats(), ant, count, level_scores)
 
     def refresh_cache(self, key, live_ids, new_levels, new_ids, fresh) -> None:
         """Forget antagonists of levels no longer live; start training those of fresh

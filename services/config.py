@@ -51,6 +51,10 @@ class TrainJobConfig(MetaTrainConfig):
     # Where the lifetimes live: "driver" (the core's single-process loop, one learner),
     # "ray" (Learner actors), or "auto": the driver for one CPU learner, Ray otherwise.
     learner_backend: str = "auto"
+    # Scorer actors training antagonists beside the learners (Ray learners only; with
+    # the driver's loop they are trained in-process). More of them when levels end
+    # faster than one can train their antagonists (`scorer/waits` in the metrics).
+    num_scorers: int = 1
     max_steps: int = 1000  # meta-steps in the whole run (a resumed run counts from 0)
     checkpoint_every: int = 50  # meta-steps between checkpoints (also at 0, the end, Ctrl-C)
     checkpoints_to_keep: int = 3
@@ -92,7 +96,7 @@ _SERVICE_FIELDS = tuple(
 )
 # Fields that may change when a run is resumed: they do not change what it computes.
 RESUMABLE_FIELDS = (
-    "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels",
+    "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels", "num_scorers",
     "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates",
 )
 
@@ -224,6 +228,7 @@ def validate(cfg: TrainJobConfig) -> None:
         "antagonist.seeds",
         "num_learners",
         "lifetimes_per_learner",
+        "num_scorers",
         "max_steps",
         "checkpoint_every",
         "checkpoints_to_keep",

@@ -115,7 +115,7 @@ class RayEngine:
       counted: ``meta/skipped`` per step, ``meta/skipped_total`` so far.
     """
 
-    def __init__(self, job: TrainJobConfig, use_gpu: bool = False, num_scorers: int = 1):
+    def __init__(self, job: TrainJobConfig, use_gpu: bool = False):
         import ray
 
         from services import actors, scorers
@@ -123,6 +123,7 @@ class RayEngine:
         self.job = job
         self.trainer: MetaTrainer = trainer_for(job.global_core())
         n, b = job.num_learners, job.per_learner
+        num_scorers = job.num_scorers
         self.slices = [slice(i * b, (i + 1) * b) for i in range(n)]
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         share = min(1.0, cpus / (n + 1 + num_scorers))  # learners, buffer, scorers fit anywhere
@@ -131,7 +132,7 @@ class RayEngine:
         self._scorer_cpus = share
         self.learners = [self._learner_cls.remote(job.core()) for _ in range(n)]
         # Antagonists are tabular A2C agents: CPU work, whatever the learners run on.
-        self.scorers = [scorers.scorer_actor(share).remote(job.global_core()) for _ in range(num_scorers)]
+        self.scorers = [scorers.start_scorer(job.global_core(), share) for _ in range(num_scorers)]
         self.buffer = self._buffer_cls.remote(job.global_core(), self.scorers, share)
         ray.get([a.ready.remote() for a in (*self.learners, *self.scorers, self.buffer)])
         self._apply = jax.jit(self._apply_impl)
@@ -282,7 +283,7 @@ class RayEngine:
         k = jax.random.fold_in(self.key, 0x5EED0000 + self.learners_replaced)
         lost = self._lost_rows(dead)
         self._replace(dead)
-        self._route(tuple(jax.random.split(k, 3)), self.life, np.zeros(0, np.int64), None, lost, set(dead))
+        self._route(tuple(jax.random.split(k, 3)), self.life, np.zeros(0, np.int64), None, np.nonzero(lost)[0], set(dead))
 
     def _restore_buffer(self) -> None:
         """Recreate the buffer actor from the last checkpoint's buffer and cache."""
@@ -372,7 +373,7 @@ class RayEngine:
         if restart.any():
             self._replace(dead)
             life, replayed, ant, count, level_scores = self._route(
-                (k_levels, k_restart, k_ant), life, idx, outcome, restart, set(dead)
+                (k_levels, k_restart, k_ant), life, idx, outcome, np.nonzero(restart)[0], set(dead)
             )
             clock.tick("route")
             if num_ended:
@@ -398,13 +399,14 @@ class RayEngine:
         out["time/coordinator_overhead"] = 1.0 - self.timings["learner_max"] / max(clock.total, 1e-12)
         return out
 
-    def _route(self, keys, life, ended_rows, outcome, restart, replaced) -> tuple:
+    def _route(self, keys, life, ended_rows, outcome, restart_rows, replaced) -> tuple:
         """Score and report the ended rows (``outcome`` = their final and optimal returns
-        and value-loss statistics, or None), hand out levels for the ``restart`` rows ([L]
-        bool) and restart them (fresh agents on their learners; whole slices on the
-        ``replaced`` learners' new actors), and start scoring the fresh levels — one
-        buffer call. Returns ``(lifetimes, replayed [L], antagonist [n], count [n],
-        scores [n])`` and makes the lifetimes current."""
+        and value-loss statistics, or None), hand out levels for ``restart_rows`` (the
+        ended rows, and in the fault path the lost ones) and restart them (fresh agents
+        on their learners; whole slices on the ``replaced`` learners' new actors), and
+        start scoring the fresh levels — one buffer call. Returns ``(lifetimes,
+        replayed [L], antagonist [n], count [n], scores [n])`` and makes the lifetimes
+        current."""
         from groove_core.metatrain import _take, pad_rows
 
         t = self.trainer
@@ -414,30 +416,35 @@ class RayEngine:
         else:  # only lost rows: nothing to report
             padded, valid = np.zeros(4, np.int64), np.zeros(4, bool)
             outcome = tuple(np.zeros(0, np.float32) for _ in range(4))
+        # In an uninterrupted run the rows that restart are the ended rows, so this is
+        # the padded list the core's step uses for both.
+        rows, draw = pad_rows(restart_rows)
         new_levels, replayed, new_ids, self._stats, ant, count, level_scores = self._buffer(
             "score_report_sample",
             *jax.device_get((k_levels, _take(life.levels, padded))),
-            np.asarray(life.level_ids)[padded], valid, restart, *outcome,
+            np.asarray(life.level_ids)[padded], valid, draw, *outcome,
         )
         replayed, new_ids = np.asarray(replayed), np.asarray(new_ids)
-        self._next_id = max(self._next_id, int(new_ids[restart].max()) + 1)
-        fresh = restart & ~replayed
+        self._next_id = max(self._next_id, int(new_ids[draw].max()) + 1)
+        fresh = draw & ~replayed
         # The core's `lifetimes.restart`, split: the small fields here, the fresh agents
         # on each learner from the same per-row keys.
         keys = np.asarray(jax.random.split(k_restart, t.cfg.num_lifetimes))
-        life = _restarted(life, restart, new_levels, new_ids, t.cfg.meta.num_inner_updates)
+        life = _restarted(life, rows[draw], _rows(new_levels, draw), new_ids[draw], t.cfg.meta.num_inner_updates)
         self.life = life  # the live set from here on (a buffer restore re-scores it)
         for i, (lr, sl) in enumerate(zip(self.learners, self.slices)):
             if i in replaced:
                 self._pending.append((i, lr.init_lifetimes.remote(keys[sl], _rows(life.levels, sl))))
                 continue
-            rows = np.nonzero(restart[sl])[0] + sl.start
-            if rows.size:
-                self._pending.append((i, lr.restart.remote(rows - sl.start, keys[rows], _rows(life.levels, rows))))
+            mine = restart_rows[(restart_rows >= sl.start) & (restart_rows < sl.stop)]
+            if mine.size:
+                self._pending.append((i, lr.restart.remote(mine - sl.start, keys[mine], _rows(life.levels, mine))))
         self._pending.append(
             (-1, self.buffer.refresh_cache.remote(np.asarray(k_ant), np.asarray(life.level_ids), new_levels, new_ids, fresh))
         )
-        return life, replayed, ant, count, level_scores
+        replayed_rows = np.zeros(t.cfg.num_lifetimes, bool)
+        replayed_rows[rows[draw]] = replayed[draw]
+        return life, replayed_rows, ant, count, level_scores
 
 
 def _eval_keys(k_eval, ended: np.ndarray, slices) -> list:
@@ -457,18 +464,22 @@ def _eval_keys(k_eval, ended: np.ndarray, slices) -> list:
     return out
 
 
-def _restarted(life, restart: np.ndarray, new_levels, new_ids, k: int):
-    """`lifetimes.restart` of the host-side fields (no agents): rows ``restart`` ([L]
-    bool) take ``new_levels``/``new_ids``, age 0 and their levels' lengths."""
-    pick = lambda new, old: np.where(restart.reshape(restart.shape + (1,) * (np.ndim(new) - 1)), new, old)  # noqa: E731
-    levels = jax.tree.map(lambda new, old: pick(np.asarray(new), np.asarray(old)).astype(np.asarray(old).dtype), new_levels, life.levels)
-    # A meta-step advances K updates, so a lifetime lasts a whole number of them.
-    lengths = np.maximum((np.asarray(levels.lifetime) + k - 1) // k, 1) * k
+def _restarted(life, rows: np.ndarray, new_levels, new_ids, k: int):
+    """`lifetimes.restart` of the host-side fields (no agents): ``rows`` (int [n]) take
+    ``new_levels``/``new_ids`` ([n, ...]), age 0 and their levels' lengths."""
+    from groove_core.lifetimes import lifetime_lengths
+
+    def put(old, new):
+        out = np.array(old)
+        out[rows] = np.asarray(new).astype(out.dtype)
+        return out
+
+    levels = jax.tree.map(put, life.levels, new_levels)
     return life.replace(
         levels=levels,
-        level_ids=np.where(restart, new_ids, life.level_ids).astype(np.int32),
-        age=np.where(restart, 0, life.age).astype(np.int32),
-        length=np.where(restart, lengths, life.length).astype(np.int32),
+        level_ids=put(life.level_ids, new_ids),
+        age=put(life.age, np.zeros(rows.shape[0], np.int32)),
+        length=put(life.length, lifetime_lengths(np.asarray(levels.lifetime)[rows], k)),
     )
 
 

@@ -34,10 +34,21 @@ from groove_core.curriculum import antagonist_cache
 from groove_core.metatrain import MetaTrainConfig, MetaTrainer, _take, trainer_for
 
 
+# Scorers run at this niceness: their work has many meta-steps of slack (a level's
+# score is needed only when its lifetime ends), while the learners, the buffer and the
+# coordinator are on every step's critical path. Where they share cores, the kernel then
+# gives the critical path the CPU first; a scorer that falls behind still gets all of it
+# the moment a lookup has to wait for it (everything else is then idle). The increment
+# is on top of Ray's own worker niceness (15 on this Ray); the kernel caps it at 19.
+SCORER_NICENESS = 10
+
+
 class Scorer:
     """Trains antagonists: one job = the fresh levels of one refresh."""
 
-    def __init__(self, cfg: MetaTrainConfig):
+    def __init__(self, cfg: MetaTrainConfig, niceness: int = 0):
+        if niceness:
+            os.nice(niceness)
         self.trainer = trainer_for(cfg)
 
     def ready(self) -> bool:
@@ -51,12 +62,14 @@ class Scorer:
         return np.asarray(self.trainer.antagonist_returns(jnp.asarray(key), levels), np.float32)
 
 
-def scorer_actor(cpus: float):
+def start_scorer(cfg: MetaTrainConfig, cpus: float):
+    """A `Scorer` actor with ``cpus`` CPUs, at `SCORER_NICENESS`."""
     import ray
 
     from services.actors import actor_env
 
-    return ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(Scorer)
+    cls = ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(Scorer)
+    return cls.remote(cfg, SCORER_NICENESS)
 
 
 class LocalPool:
@@ -109,7 +122,7 @@ class RayPool:
                     ray.kill(self.scorers[i])
                 except Exception:  # already gone
                     pass
-                self.scorers[i] = scorer_actor(self.cpus).remote(self.cfg)
+                self.scorers[i] = start_scorer(self.cfg, self.cpus)
                 self.replaced += 1
                 ref = self.scorers[i].score.remote(key, levels)
 

@@ -109,3 +109,39 @@ def test_non_finite_meta_gradient_is_skipped_not_applied(trainer, run):
     )
     assert not bool(finite) and not np.isfinite(float(grad_norm))
     assert _leaves_equal(eta, state.eta) and _leaves_equal(opt_state, state.opt_state)
+
+
+def test_restart_touches_only_the_listed_rows(trainer):
+    """`lifetimes.restart` on a padded row list: listed rows get fresh agents drawn from
+    their own entry of split(key, L), new levels and ids, age 0; every other row, and
+    the padding, changes nothing."""
+    from groove_core import lifetimes as lt
+    from groove_core.lpg.meta import init_agent_state
+
+    life = trainer.init().lifetimes
+    other = trainer.init().lifetimes.replace(level_ids=jnp.arange(100, 104, dtype=jnp.int32))
+    key = jax.random.PRNGKey(7)
+    rows, valid = jnp.array([2, 0, 2, 2]), jnp.array([True, True, False, False])
+    new_levels = jax.tree.map(lambda x: x[jnp.array([1, 3, 0, 0])], other.levels)
+    new_ids = jnp.array([101, 103, 100, 100], jnp.int32)
+    out = trainer._restart(key, life, rows, valid, new_levels, new_ids)
+    for r in (1, 3):
+        assert _leaves_equal(jax.tree.map(lambda x: x[r], out), jax.tree.map(lambda x: x[r], life))
+    keys = jax.random.split(key, 4)
+    for j, r in enumerate((2, 0)):
+        row = jax.tree.map(lambda x: x[r], out)
+        level = jax.tree.map(lambda x: x[j], new_levels)
+        fresh = init_agent_state(keys[r], trainer.env, trainer.agent, trainer.rule, level, TINY.meta)
+        assert _leaves_equal(row.agents, fresh) and _leaves_equal(row.levels, level)
+        assert int(row.level_ids) == int(new_ids[j]) and int(row.age) == 0
+        assert int(row.length) == int(lt.lifetime_lengths(level.lifetime, TINY.meta.num_inner_updates))
+
+
+def test_a_step_draws_levels_only_for_the_lifetimes_that_end(run):
+    """Fresh ids are handed out only to ended lifetimes that were not given a replay."""
+    states, logs = run
+    for before, after, m in zip(states, states[1:], logs):
+        handed = int(after.buffer.next_id) - int(before.buffer.next_id)
+        changed = int(np.sum(np.asarray(after.lifetimes.level_ids) != np.asarray(before.lifetimes.level_ids)))
+        assert changed <= handed + round(m.get("buffer/replay_fraction", 0.0) * m["lifetime/ended"]) <= m["lifetime/ended"]
+        assert handed == round((1 - m.get("buffer/replay_fraction", 0.0)) * m["lifetime/ended"])

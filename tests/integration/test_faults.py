@@ -130,6 +130,23 @@ def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
     assert (np.asarray(antagonist_cache.lookup(state.cache, ids)[1]) > 0).all()  # every live level scored
 
 
+def test_scorers_run_below_the_critical_path(engine):
+    """Scorers run niced below the learners and the buffer (`start_scorer`, which also
+    makes a dead one's replacement)."""
+    import os
+
+    import ray
+
+    from services.scorers import SCORER_NICENESS
+
+    def niceness(actor):
+        return os.getpriority(os.PRIO_PROCESS, ray.get(actor.pid.remote()))
+
+    # Ray starts its workers niced already (15 here); the kernel caps niceness at 19.
+    (base,) = {niceness(a) for a in (engine.buffer, *engine.learners)}
+    assert {niceness(s) for s in engine.scorers} == {min(base + SCORER_NICENESS, 19)} and base < 19
+
+
 def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     sigkill(engine.scorers[0])
     next_id = engine._next_id

@@ -103,6 +103,7 @@ def test_flat_params_cover_every_field():
         ("checkpoint_every=0", "checkpoint_every"),
         ("max_steps=-1", "max_steps"),
         ("num_learners=0", "num_learners"),
+        ("num_scorers=0", "num_scorers"),
         ("lifetimes_per_learner=3", "lifetimes_per_learner"),
         ("experiment=' '", "experiment"),
         ("levels.max_size=40", "levels"),  # the core's LevelDistribution.validate
