@@ -157,6 +157,8 @@ class MetaTrainer:
         self._sample = jax.jit(self._sample_impl)
         self._report = jax.jit(self.sampler.report_batch)
         self._prune = jax.jit(antagonist_cache.prune)
+        self._cache_update = jax.jit(antagonist_cache.update)
+        self._cache_lookup = jax.jit(antagonist_cache.lookup)
         self._restart = jax.jit(
             lambda k, life, rows, valid, levels, ids: lt.restart(
                 k, life, rows, valid, levels, ids, self.env, self.agent, self.rule, cfg.meta
@@ -258,13 +260,34 @@ class MetaTrainer:
         rets = self._train_antagonists(jax.random.split(key, size), _take(levels, padded))
         return jnp.asarray(np.asarray(rets)[: idx.shape[0]].reshape(n, seeds).mean(axis=1))
 
+    def cache_update(self, cache, ids, returns):
+        """`antagonist_cache.update` with ``ids``/``returns`` [n] padded to a bucket size by
+        id −1 (which the update skips), so it compiles once per bucket, not per n."""
+        ids = np.asarray(ids, np.int32).reshape(-1)
+        if not ids.size:
+            return cache
+        valid = np.ones(_bucket(ids.size), bool)
+        valid[ids.size:] = False
+        padded_ids = np.where(valid, pad_to(ids, valid), -1).astype(np.int32)
+        return self._cache_update(cache, padded_ids, pad_to(np.asarray(returns, np.float32).reshape(-1), valid))
+
+    def cache_lookup(self, cache, ids) -> tuple[np.ndarray, np.ndarray]:
+        """`antagonist_cache.lookup` of ``ids`` [n] (padded like `cache_update`): ``(mean
+        [n], count [n])``, numpy."""
+        ids = np.asarray(ids, np.int32).reshape(-1)
+        size = _bucket(max(ids.size, 1))
+        padded = np.full(size, -1, np.int32)
+        padded[: ids.size] = ids
+        mean, count = self._cache_lookup(cache, padded)
+        return np.asarray(mean)[: ids.size], np.asarray(count)[: ids.size]
+
     def _score_antagonists(self, key, cache, levels, ids, fresh: np.ndarray):
         """Train and cache the antagonist of every fresh level (``fresh`` bool [n])."""
         if not self.needs_antagonist or not fresh.any():
             return cache
         idx = np.nonzero(fresh)[0]
         rets = self.antagonist_returns(key, _take(levels, idx))
-        return antagonist_cache.update(cache, jnp.asarray(ids)[idx], rets)
+        return self.cache_update(cache, np.asarray(ids)[idx], rets)
 
     # -- phases of a meta-step, shared with the distributed engine -----------------------
 
@@ -357,7 +380,7 @@ class MetaTrainer:
             final, rand, opt = self.evaluate_ended(
                 k_eval, _take(life.agents, padded), _take(life.levels, padded), num_ended
             )
-            ant, count = (np.asarray(x) for x in antagonist_cache.lookup(cache, life.level_ids[idx]))
+            ant, count = self.cache_lookup(cache, np.asarray(life.level_ids)[idx])
             # The ended rows are the rows that restart: one padded list serves both.
             buffer, level_scores, new_levels, replayed, new_ids = self.score_report_sample(
                 k_levels, buffer, _take(life.levels, padded), life.level_ids[padded], valid,

@@ -117,12 +117,15 @@ class LearnerWorker:
     def get_agents(self):
         return jax.device_get(self.agents)
 
-    def meta_step(self, eta, keys, ending, eval_keys=None) -> dict:
+    def meta_step(self, eta, keys, ending, eval_keys=None, restart=None) -> dict:
         """K updates of every row driven by ``eta``; ``keys`` uint32 [B, 2] per-row keys,
         ``ending`` bool [B] rows whose lifetime ends with this step, and for those rows
         (in row order) ``eval_keys = (agent keys, random-policy keys)``, uint32 [n, 2]
         each: the keys the core's evaluation gives them. The ended rows are evaluated
-        here, so their agents never travel."""
+        here, so their agents never travel. ``restart``: the `restart` arguments of rows
+        that ended last step, applied first (one call per step instead of two)."""
+        if restart is not None:
+            self.restart(*restart)
         t0 = time.perf_counter()
         if self.mesh is not None:
             eta, keys = jax.device_put(eta, self._replicated), self._put_rows(np.asarray(keys))

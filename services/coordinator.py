@@ -139,6 +139,9 @@ class RayEngine:
         # Calls not yet waited for (restarts, cache refreshes): (learner index or -1 for
         # the buffer, object ref), so a failure names the actor that died.
         self._pending: list[tuple[int, object]] = []
+        # Per learner, the restarts of its rows that travel with its next meta-step call
+        # ("the replacement levels with its next step"): (rows, keys, levels).
+        self._restarts: dict[int, tuple] = {}
         self._dead: set[int] = set()  # learners found dead, not yet replaced
         self.learners_replaced = 0
         self.buffer_restores = 0
@@ -167,6 +170,7 @@ class RayEngine:
         # the agents live on the learners only (fetched for snapshots).
         host = jax.device_get(s.lifetimes)
         self.life = host.replace(agents=None)
+        self._restarts.clear()  # the learners get this state's rows whole
         # The buffer actor's half of the state as last checkpointed (this state, or the
         # last snapshot): what a dead buffer actor is recreated from.
         self._saved = jax.device_get((s.buffer, s.cache))
@@ -190,6 +194,7 @@ class RayEngine:
         import ray
 
         while True:
+            self._flush_restarts()
             self._wait()
             if self._dead:  # found dead between steps: their rows restart before reading
                 self._recover(sorted(self._dead))
@@ -218,6 +223,12 @@ class RayEngine:
                 lifetimes_ended=self.ended_total,
             )
         )
+
+    def _flush_restarts(self) -> None:
+        """Send the restarts waiting for a next meta-step now (a snapshot reads agents)."""
+        for i, restart in sorted(self._restarts.items()):
+            self._pending.append((i, self.learners[i].restart.remote(*restart)))
+        self._restarts.clear()
 
     def _wait(self) -> None:
         """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
@@ -332,9 +343,10 @@ class RayEngine:
         ended = np.asarray(life.age >= life.length)
         eval_keys = _eval_keys(k_eval, ended, self.slices)
         eta_ref = ray.put(jax.device_get(self.eta))
+        restarts, self._restarts = self._restarts, {}
         refs = [
-            lr.meta_step.remote(eta_ref, adv_keys[sl], ended[sl], ek)
-            for lr, sl, ek in zip(self.learners, self.slices, eval_keys)
+            lr.meta_step.remote(eta_ref, adv_keys[sl], ended[sl], ek, restarts.get(i))
+            for i, (lr, sl, ek) in enumerate(zip(self.learners, self.slices, eval_keys))
         ]
         clock.tick("dispatch")
         self._wait()  # last step's restarts and cache refreshes, overlapped with this step
@@ -433,12 +445,13 @@ class RayEngine:
         life = _restarted(life, rows[draw], _rows(new_levels, draw), new_ids[draw], t.cfg.meta.num_inner_updates)
         self.life = life  # the live set from here on (a buffer restore re-scores it)
         for i, (lr, sl) in enumerate(zip(self.learners, self.slices)):
-            if i in replaced:
+            if i in replaced:  # a new actor: all its rows fresh, now (covers any restart)
+                self._restarts.pop(i, None)
                 self._pending.append((i, lr.init_lifetimes.remote(keys[sl], _rows(life.levels, sl))))
                 continue
             mine = restart_rows[(restart_rows >= sl.start) & (restart_rows < sl.stop)]
             if mine.size:
-                self._pending.append((i, lr.restart.remote(mine - sl.start, keys[mine], _rows(life.levels, mine))))
+                self._restarts[i] = (mine - sl.start, keys[mine], _rows(life.levels, mine))
         self._pending.append(
             (-1, self.buffer.refresh_cache.remote(np.asarray(k_ant), np.asarray(life.level_ids), new_levels, new_ids, fresh))
         )

@@ -181,8 +181,7 @@ class ScoreBook:
         ids = np.asarray(ids)
         last = max((r.seq for r in self._queue if r.ids is not None and np.isin(r.ids, ids).any()), default=-1)
         self._apply_until(last)
-        ant, count = antagonist_cache.lookup(self._cache, jnp.asarray(ids))
-        return np.asarray(ant), np.asarray(count)
+        return self.trainer.cache_lookup(self._cache, ids)
 
     def cache(self) -> antagonist_cache.AntagonistCache:
         """The cache with every refresh applied (waits for all scoring in flight)."""
@@ -211,5 +210,5 @@ class ScoreBook:
         cache = self.trainer._prune(self._cache, jnp.asarray(r.keep))
         if r.handle is not None:
             rets = self.pool.result(r.handle, r.key, r.levels)
-            cache = antagonist_cache.update(cache, jnp.asarray(r.ids), jnp.asarray(rets))
+            cache = self.trainer.cache_update(cache, r.ids, rets)
         self._cache = cache
