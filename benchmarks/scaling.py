@@ -13,17 +13,22 @@ fewer cores than learners the learners get fractional CPUs and share the cores.
 Figures, per N:
   scaling_meta_steps_per_s        timed meta-steps ÷ their wall time
   scaling_lifetime_updates_per_s  lifetimes × K agent updates per second (the work rate)
-  scaling_coordinator_overhead    Σ (step time − slowest learner's jitted meta-gradient)
-                                  ÷ Σ step time: the share of a meta-step spent outside
-                                  the learners' jitted work — dispatch and gathering
-                                  (Ray calls, object transfers), averaging and applying
-                                  the gradient, evaluating ended agents, buffer calls and
-                                  routing levels, restarts, metrics, logging
+  scaling_coordinator_overhead    Σ (step time − slowest learner's jitted work − time
+                                  the buffer waited for antagonist scores) ÷ Σ step time:
+                                  the share of a meta-step the coordinator's own work
+                                  takes — dispatch and gathering (Ray calls, object
+                                  transfers), averaging and applying the gradient, the
+                                  buffer call and routing levels, metrics, logging
   scaling_score_waits             lookups that had to wait for an antagonist score (a
                                   lifetime that ended before its level's score was in)
+  scaling_score_wait_fraction     Σ time those lookups waited ÷ Σ step time: not the
+                                  coordinator's work but the scorer pool falling behind
+                                  (more scorers, or cores for them, remove it)
+  scaling_outside_learners_fraction  the two together: Σ (step − slowest learner) ÷ Σ step
   scaling_phase_seconds           mean seconds per step of each coordinator phase
                                   (config.phase names it; see `RayEngine._step`)
-The learners time their own jitted work (``block_until_ready`` around the meta-gradient)
+The learners time their own jitted work (``block_until_ready`` around the restarts of their
+rows, the meta-gradient and the evaluation of the rows that end)
 and return it with their gradient.
 """
 
@@ -66,7 +71,7 @@ def measure(n: int, args) -> None:
         window = _Window(engine.trainer.transitions_per_step())
         log = queue.Queue()  # stands in for the tracker's queue
         step_s, learner_s, phases = [], [], {}
-        waits0 = engine._buffer("stats")["scorer/waits"]
+        stats0 = engine._buffer("stats")
         for _ in range(args.steps):
             t0 = time.perf_counter()
             metrics = engine.step()
@@ -76,7 +81,9 @@ def measure(n: int, args) -> None:
             learner_s.append(engine.timings["learner_max"])
             for k, v in engine.timings.items():
                 phases[k] = phases.get(k, 0.0) + v  # a phase a step skipped counts 0
-        waits = engine._buffer("stats")["scorer/waits"] - waits0
+        stats1 = engine._buffer("stats")
+        waits = stats1["scorer/waits"] - stats0["scorer/waits"]
+        wait_s = stats1["scorer/wait_s"] - stats0["scorer/wait_s"]
     finally:
         engine.close()
     total = float(np.sum(step_s))
@@ -92,10 +99,12 @@ def measure(n: int, args) -> None:
     k = job.meta.num_inner_updates
     emit("scaling_meta_steps_per_s", args.steps / total, "meta-steps/s", **cfg)
     emit("scaling_lifetime_updates_per_s", args.steps * job.total_lifetimes * k / total, "agent updates/s", **cfg)
-    overhead = (total - float(np.sum(learner_s))) / total
-    emit("scaling_coordinator_overhead", overhead, "fraction of step time", **cfg,
+    outside = total - float(np.sum(learner_s))
+    emit("scaling_coordinator_overhead", (outside - wait_s) / total, "fraction of step time", **cfg,
          step_s=total / args.steps, learner_jit_s=float(np.mean(learner_s)))
     emit("scaling_score_waits", waits, "steps that waited for an antagonist score", **cfg)
+    emit("scaling_score_wait_fraction", wait_s / total, "fraction of step time", **cfg)
+    emit("scaling_outside_learners_fraction", outside / total, "fraction of step time", **cfg)
     for name, total_s in sorted(phases.items()):
         emit("scaling_phase_seconds", total_s / args.steps, "s/step", **cfg, phase=name)
 

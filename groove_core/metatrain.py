@@ -178,14 +178,19 @@ class MetaTrainer:
         grad, lifetimes, metrics, ended = lt.advance(
             eta, lifetimes, key, self.env, self.agent, self.rule, self.cfg.meta
         )
+        eta, opt_state, grad_norm, finite = self.apply_gradient(eta, opt_state, grad)
+        return eta, opt_state, lifetimes, metrics, ended, grad_norm, finite
+
+    def apply_gradient(self, eta, opt_state, grad):
+        """One optimiser step on η (clipping is in the optimiser); a non-finite gradient
+        is refused: η and the optimiser state stay. ``(eta, opt_state, grad_norm,
+        finite)``; traceable (the distributed engine jits it for its averaged gradient)."""
         grad_norm = optax.global_norm(grad)
         finite = jnp.isfinite(grad_norm)
         updates, new_opt_state = self.optimizer.update(grad, opt_state, eta)
         new_eta = optax.apply_updates(eta, updates)
         keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        eta = jax.tree.map(keep, new_eta, eta)
-        opt_state = jax.tree.map(keep, new_opt_state, opt_state)
-        return eta, opt_state, lifetimes, metrics, ended, grad_norm, finite
+        return jax.tree.map(keep, new_eta, eta), jax.tree.map(keep, new_opt_state, opt_state), grad_norm, finite
 
     @staticmethod
     def eval_keys(key, size: int):

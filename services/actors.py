@@ -229,6 +229,7 @@ class LevelBufferWorker:
     def stats(self) -> dict:
         out = self.trainer.buffer_metrics(self.buffer)
         out["scorer/waits"] = self.book.waits
+        out["scorer/wait_s"] = self.book.wait_s
         out["scorer/in_flight"] = self.book.in_flight
         out["scorer/replaced"] = getattr(self.book.pool, "replaced", 0)
         return out

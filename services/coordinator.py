@@ -135,7 +135,7 @@ class RayEngine:
         self.scorers = [scorers.start_scorer(job.global_core(), share) for _ in range(num_scorers)]
         self.buffer = self._buffer_cls.remote(job.global_core(), self.scorers, share)
         ray.get([a.ready.remote() for a in (*self.learners, *self.scorers, self.buffer)])
-        self._apply = jax.jit(self._apply_impl)
+        self._apply = jax.jit(self.trainer.apply_gradient)
         # Calls not yet waited for (restarts, cache refreshes): (learner index or -1 for
         # the buffer, object ref), so a failure names the actor that died.
         self._pending: list[tuple[int, object]] = []
@@ -146,17 +146,6 @@ class RayEngine:
         self.learners_replaced = 0
         self.buffer_restores = 0
         self.timings: dict[str, float] = {}  # seconds of the last step's phases
-
-    def _apply_impl(self, eta, opt_state, grad):
-        # The tail of `MetaTrainer._meta_step_impl`: a non-finite gradient is refused.
-        import optax
-
-        grad_norm = optax.global_norm(grad)
-        finite = jnp.isfinite(grad_norm)
-        updates, new_opt_state = self.trainer.optimizer.update(grad, opt_state, eta)
-        new_eta = optax.apply_updates(eta, updates)
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        return jax.tree.map(keep, new_eta, eta), jax.tree.map(keep, new_opt_state, opt_state), grad_norm, finite
 
     # -- state ------------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
+import time
 from typing import Any
 
 import jax
@@ -148,6 +149,7 @@ class ScoreBook:
         self._queue: collections.deque[_Refresh] = collections.deque()
         self._seq = 0
         self.waits = 0  # lookups that had to wait for a score (timing, not results)
+        self.wait_s = 0.0  # seconds those lookups spent waiting
 
     def reset(self, cache) -> None:
         """Start from ``cache`` (a restored state); refreshes in flight are dropped."""
@@ -199,11 +201,14 @@ class ScoreBook:
 
     def _apply_until(self, seq: int) -> None:
         waited = False
+        t0 = time.perf_counter()
         while self._queue and self._queue[0].seq <= seq:
             r = self._queue.popleft()
             waited |= not self._ready(r)
             self._apply(r)
-        self.waits += int(waited)
+        if waited:
+            self.waits += 1
+            self.wait_s += time.perf_counter() - t0
         self._apply_ready()
 
     def _apply(self, r: _Refresh) -> None:

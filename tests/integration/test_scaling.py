@@ -90,13 +90,34 @@ def test_scaling_benchmark_reports_its_figures(ray_cluster):
     rows = [json.loads(x) for x in buf.getvalue().splitlines()]
     figures = {r["figure"]: r for r in rows if r["figure"] != "scaling_phase_seconds"}
     assert set(figures) == {
-        "scaling_meta_steps_per_s", "scaling_lifetime_updates_per_s", "scaling_coordinator_overhead", "scaling_score_waits",
+        "scaling_meta_steps_per_s", "scaling_lifetime_updates_per_s", "scaling_coordinator_overhead",
+        "scaling_score_waits", "scaling_score_wait_fraction", "scaling_outside_learners_fraction",
     }
-    ov = figures["scaling_coordinator_overhead"]
-    assert 0.0 < ov["value"] < 1.0 and ov["config"]["learners"] == 2
-    # overhead = 1 - (learners' jitted seconds / step seconds), per step on average
-    assert abs(ov["value"] - (1 - ov["config"]["learner_jit_s"] / ov["config"]["step_s"])) < 1e-9
+    ov, waited = figures["scaling_coordinator_overhead"], figures["scaling_score_wait_fraction"]["value"]
+    outside = figures["scaling_outside_learners_fraction"]["value"]
+    assert 0.0 < ov["value"] < 1.0 and ov["config"]["learners"] == 2 and waited >= 0.0
+    # outside the learners = 1 - (learners' jitted seconds / step seconds), per step on
+    # average; the coordinator's own share is that less the waits for antagonist scores
+    assert abs(outside - (1 - ov["config"]["learner_jit_s"] / ov["config"]["step_s"])) < 1e-9
+    assert abs(ov["value"] - (outside - waited)) < 1e-9
     steps = figures["scaling_meta_steps_per_s"]["value"]
     assert abs(steps - 1 / ov["config"]["step_s"]) < 1e-6 * steps
     phases = {r["config"]["phase"] for r in rows if r["figure"] == "scaling_phase_seconds"}
     assert {"dispatch", "gather", "apply", "step", "learner_max"} <= phases
+
+
+def test_coordinator_costs_benchmark_reports_its_figures():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import coordinator_costs
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        coordinator_costs.main(["--learners", "1", "--ended", "3", "--repeats", "1"])
+    rows = {r["figure"]: r for r in map(json.loads, buf.getvalue().splitlines())}
+    assert set(rows) == {
+        "coordinator_average_gradients_s", "coordinator_apply_s", "meta_gradient_bytes",
+        "buffer_score_report_sample_s", "buffer_cache_lookup_s", "buffer_cache_refresh_s",
+    }
+    assert all(r["value"] > 0 for r in rows.values())
+    assert rows["meta_gradient_bytes"]["value"] == 271_786 * 4  # η of the paper's LSTM-256 LPG
+    assert rows["buffer_score_report_sample_s"]["config"]["capacity"] == 4000

@@ -1,0 +1,139 @@
+"""What the coordinator and the buffer do per meta-step, timed at the paper's shapes;
+one JSON line per figure.
+
+    python benchmarks/coordinator_costs.py [--learners 8] [--ended 15] [--repeats 20]
+
+The `paper` preset with ``--learners`` N data-parallel learners (L = N × 512 lifetimes,
+buffer capacity 4000, LSTM 256). The buffer is first filled to capacity with generated
+levels and random scores, so the rank and staleness distributions, the duplicate check
+and the antagonist cache run at full size. ``--ended`` is the number of lifetimes that
+end in a step (≈ 1.86 per learner at the paper's lifetime range: see docs/cluster.md).
+Every figure is the median of ``--repeats`` calls after one that compiles.
+
+Figures:
+  coordinator_average_gradients_s  Σ nᵢgᵢ/Σ nᵢ of N meta-gradients (float64, host)
+  coordinator_apply_s              the jitted clip + Adam + non-finite guard on η
+  buffer_score_report_sample_s     the buffer call's core: score the ended lifetimes,
+                                   report them, draw their replacement levels
+  buffer_cache_lookup_s            the antagonist returns of the ended lifetimes' levels
+  buffer_cache_refresh_s           prune the cache to the live ids, fold in fresh returns
+  meta_gradient_bytes              η's size in float32 (one meta-gradient)
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from env_throughput import emit  # noqa: E402
+
+
+def median_seconds(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # compiles
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def filled_buffer(trainer, key):
+    """The buffer at capacity: generated levels with random scores, reported in chunks."""
+    cap = trainer.sampler.capacity
+    buffer = trainer.sampler.init(trainer.generate(jax.random.PRNGKey(0)))
+    k_levels, k_scores = jax.random.split(key)
+    levels = jax.jit(jax.vmap(trainer.generate))(jax.random.split(k_levels, cap))
+    scores = np.asarray(jax.random.normal(k_scores, (cap,)), np.float32)
+    chunk = 500
+    for start in range(0, cap, chunk):
+        idx = np.arange(start, min(start + chunk, cap))
+        pad = np.concatenate([idx, np.full(chunk - idx.size, idx[0])])
+        valid = np.arange(chunk) < idx.size
+        buffer, _ = trainer._report(
+            buffer, jax.tree.map(lambda a: a[pad], levels), jnp.asarray(scores[pad]), jnp.asarray(pad, jnp.int32), valid
+        )
+    buffer = buffer.replace(next_id=jnp.int32(cap))
+    return buffer, levels
+
+
+def main(argv=None) -> None:
+    from groove_core.lpg.network import init_lpg
+    from groove_core.metatrain import _take, pad_rows, trainer_for
+    from services import config
+    from services.coordinator import average_gradients
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--learners", type=int, default=8)
+    p.add_argument("--ended", type=int, default=15)
+    p.add_argument("--repeats", type=int, default=20)
+    args = p.parse_args(argv)
+
+    job = config.resolve("paper", flags={"num_learners": args.learners})
+    trainer = trainer_for(job.global_core())
+    L, n = job.total_lifetimes, args.ended
+    cfg = {"preset": "paper", "learners": args.learners, "lifetimes": L, "ended": n,
+           "capacity": trainer.sampler.capacity, "repeats": args.repeats}
+    rng = np.random.default_rng(0)
+
+    # -- η: averaging N gradients and applying them ----------------------------------
+    eta = jax.device_get(init_lpg(jax.random.PRNGKey(0), trainer.rule))
+    grads = [jax.tree.map(lambda a: rng.normal(size=a.shape).astype(a.dtype), eta) for _ in range(args.learners)]
+    counts = [job.per_learner] * args.learners
+    emit("coordinator_average_gradients_s", median_seconds(lambda: average_gradients(grads, counts), args.repeats), "s", **cfg)
+    apply = jax.jit(trainer.apply_gradient)  # what RayEngine jits
+    opt_state = trainer.optimizer.init(eta)
+    emit("coordinator_apply_s", median_seconds(lambda: apply(eta, opt_state, grads[0]), args.repeats), "s", **cfg)
+    size = sum(np.asarray(a).size * 4 for a in jax.tree.leaves(eta))
+    emit("meta_gradient_bytes", float(size), "bytes", **cfg)
+
+    # -- the buffer call ---------------------------------------------------------------
+    buffer, stored = filled_buffer(trainer, jax.random.PRNGKey(1))
+    rows = np.sort(rng.choice(trainer.sampler.capacity, n, replace=False))
+    padded, valid = pad_rows(rows)
+    ended_levels, ended_ids = _take(stored, padded), np.asarray(padded, np.int32)
+    final, optimal = rng.uniform(0, 1, n), rng.uniform(1, 2, n)
+    ant, count = rng.uniform(0, 1, n), np.ones(n, np.int32)
+    zeros = np.zeros(n)
+    keys = iter(jax.random.split(jax.random.PRNGKey(2), args.repeats + 1))
+
+    def curriculum():
+        # The same buffer each time: a step's cost, not a run's drift.
+        return trainer.score_report_sample(
+            next(keys), buffer, ended_levels, ended_ids, valid, final, optimal, ant, count, zeros, zeros, valid
+        )[0]
+
+    emit("buffer_score_report_sample_s", median_seconds(curriculum, args.repeats), "s", **cfg)
+
+    cache = _full_cache(trainer, L)
+    emit("buffer_cache_lookup_s", median_seconds(lambda: trainer.cache_lookup(cache, rows), args.repeats), "s", **cfg)
+    live = np.arange(trainer.sampler.capacity, trainer.sampler.capacity + L, dtype=np.int32)
+    prune_ids = jnp.concatenate([jnp.asarray(buffer.ids), jnp.asarray(live)])
+    rets = rng.normal(size=n).astype(np.float32)
+
+    def refresh():
+        return trainer.cache_update(trainer._prune(cache, prune_ids), live[:n], rets)
+
+    emit("buffer_cache_refresh_s", median_seconds(refresh, args.repeats), "s", **cfg)
+
+
+def _full_cache(trainer, num_lifetimes: int):
+    """The antagonist cache as a long run holds it: every stored and live level scored."""
+    from groove_core.curriculum import antagonist_cache
+
+    cap = trainer.sampler.capacity
+    cache = antagonist_cache.init(cap + 2 * num_lifetimes)
+    ids = np.arange(cap + num_lifetimes, dtype=np.int32)
+    return trainer.cache_update(cache, ids, np.zeros(ids.size, np.float32))
+
+
+if __name__ == "__main__":
+    main()
