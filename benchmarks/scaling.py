@@ -1,7 +1,7 @@
 """Scaling of the Ray engine with the number of learners; one JSON line per figure.
 
-    python benchmarks/scaling.py [--learners 1 2 4 8] [--preset smoke]
-                                 [--per-learner 2] [--steps 20] [--warmup 4]
+    python benchmarks/scaling.py [--learners 1 2 4 8] [--preset cpu]
+                                 [--per-learner 16] [--steps 16] [--warmup 8]
                                  [--scorers 1] [-o KEY=VALUE ...]
 
 For each N a `RayEngine` of N learners × ``--per-learner`` lifetimes (data-parallel, as
@@ -9,6 +9,11 @@ For each N a `RayEngine` of N learners × ``--per-learner`` lifetimes (data-para
 and then ``--steps`` timed ones, each followed by what `Coordinator.run` does with a
 step's metrics (the logging window and a queue put to the tracker). On a machine with
 fewer cores than learners the learners get fractional CPUs and share the cores.
+
+The default learner is the `cpu` preset's: the configuration that meta-trains on a
+2-core machine (16 lifetimes × 32 envs, T = 20, K = 5, LSTM 64). ``--preset smoke
+--per-learner 2`` makes the learners' work tiny, which shows the coordinator's fixed
+per-step costs at their largest share.
 
 Figures, per N:
   scaling_meta_steps_per_s        timed meta-steps ÷ their wall time
@@ -112,10 +117,10 @@ def measure(n: int, args) -> None:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--learners", type=int, nargs="+", default=[1, 2, 4, 8])
-    p.add_argument("--preset", default="smoke")
-    p.add_argument("--per-learner", type=int, default=2)
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--warmup", type=int, default=4)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--per-learner", type=int, default=16)
+    p.add_argument("--steps", type=int, default=16)
+    p.add_argument("--warmup", type=int, default=8)
     p.add_argument("--scorers", type=int, default=1)
     p.add_argument("-o", "--override", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--num-cpus", type=int, default=os.cpu_count())

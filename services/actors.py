@@ -100,6 +100,12 @@ class LearnerWorker:
     def devices(self) -> list[str]:
         return [str(d) for d in jax.devices()]
 
+    def accelerators(self) -> dict:
+        """The GPUs Ray assigned this learner and what it made visible to JAX."""
+        import ray
+
+        return {"gpu_ids": [str(g) for g in ray.get_gpu_ids()], "cuda_visible": os.environ.get("CUDA_VISIBLE_DEVICES")}
+
     def _put_rows(self, tree):
         """[B, ...] arrays onto the device(s): split over the lifetime axis when sharded."""
         return jax.device_put(tree, self._row_sharding) if self.mesh is not None else jax.device_put(tree)
@@ -245,11 +251,12 @@ def actor_env() -> dict:
 
 
 def learner_actor(use_gpu: bool, cpus: float):
-    """`LearnerWorker` as a Ray actor: one GPU each on GPU clusters, else ``cpus`` CPUs
-    (fractional, so more learners than cores can share a small machine)."""
+    """`LearnerWorker` as a Ray actor with ``cpus`` CPUs (fractional, so more learners than
+    cores can share a small machine) and, on GPU clusters, one GPU each. The CPU share is
+    the same either way: it is what lets the buffer and scorers fit beside the learners."""
     import ray
 
-    opts = {"num_gpus": 1, "num_cpus": 1} if use_gpu else {"num_cpus": cpus}
+    opts = {"num_gpus": 1, "num_cpus": cpus} if use_gpu else {"num_cpus": cpus}
     return ray.remote(**opts, max_restarts=0, runtime_env={"env_vars": actor_env()})(LearnerWorker)
 
 

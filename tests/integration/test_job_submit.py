@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -61,7 +62,10 @@ def head():
         f"--metrics-export-port={free_port()}", "--disable-usage-stats",
     ]
     log = open(root / "head.log", "w")
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=clean_env(**auth), start_new_session=True)
+    # `ray job stop` sends SIGTERM, then SIGKILL after RAY_JOB_STOP_WAIT_TIME_S (3 s by
+    # default), as docs/cluster.md says to raise it: time to finish the step and checkpoint.
+    env = clean_env(**auth, RAY_JOB_STOP_WAIT_TIME_S="120")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     url = f"http://127.0.0.1:{dashboard}"
     try:
         deadline = time.monotonic() + 120
@@ -97,7 +101,10 @@ def ray_cli(head, command, *args, env=None, timeout=300):
     )
 
 
-def test_submitted_smoke_job_succeeds(head, tmp_path):
+def test_stopped_job_checkpoints_and_its_resubmission_succeeds(head, tmp_path):
+    """A long job stopped with `ray job stop` (SIGTERM) finishes its step, checkpoints and
+    ends its MLflow run as KILLED; the same run resubmitted with --resume runs to
+    SUCCEEDED, into the same run, with its checkpoints in the job's GROOVE_HOME."""
     from mlflow import MlflowClient
 
     from services import paths, tracking
@@ -111,30 +118,46 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
             "GROOVE_GIT_COMMIT": tracking.git_commit(REPO) or "",
         },
     }
-    submit = (
-        "submit", "--working-dir", ".", "--runtime-env-json", json.dumps(runtime_env),
-        "--", "groove", "train", "--preset", "smoke", "--address", "auto", "--max-steps", "2",
-    )
-    # The dashboard answers before its job agent has registered; on a loaded machine that
-    # can take a while, and until then a submission is refused without creating a job.
-    deadline = time.monotonic() + 120
-    while True:
-        r = ray_cli(head, *submit)
-        if "No available agent to submit job" not in r.stdout + r.stderr or time.monotonic() > deadline:
-            break
-        time.sleep(2)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    out = r.stdout + r.stderr
-    assert "succeeded" in out and "finished 2 meta-steps" in out, out[-3000:]
-    # The run and its checkpoints are in the job's GROOVE_HOME, not in the vanished copy.
+
+    def submit(*train_args, wait=True):
+        args = ("submit", *(() if wait else ("--no-wait",)), "--working-dir", ".",
+                "--runtime-env-json", json.dumps(runtime_env), "--", "groove", "train", "--address", "auto", *train_args)
+        # The dashboard answers before its job agent has registered; on a loaded machine
+        # that can take a while, and until then a submission is refused without a job.
+        deadline = time.monotonic() + 120
+        while True:
+            r = ray_cli(head, *args)
+            if "No available agent to submit job" not in r.stdout + r.stderr or time.monotonic() > deadline:
+                break
+            time.sleep(2)
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+        return r.stdout + r.stderr
+
+    out = submit("--preset", "smoke", "--max-steps", "100000", wait=False)
+    job_id = re.search(r"Job '([^']+)' submitted successfully", out).group(1)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not list(home.glob("checkpoints/*/3")):
+        time.sleep(1)
+    assert list(home.glob("checkpoints/*/3")), ray_cli(head, "logs", job_id).stdout[-3000:]
+    stop = ray_cli(head, "stop", job_id)
+    assert stop.returncode == 0, stop.stdout[-2000:] + stop.stderr[-2000:]
+    assert "was stopped" in ray_cli(head, "status", job_id).stdout
+    logs = ray_cli(head, "logs", job_id).stdout
+    stopped_at = int(re.search(r"stopped at meta-step (\d+); checkpoint written", logs).group(1))
+    assert "Traceback" not in logs, logs[-3000:]
+
     client = MlflowClient(paths.sqlite_uri(home / "mlflow.db"))
     (run,) = client.search_runs([client.get_experiment_by_name("groove-smoke").experiment_id])
-    assert run.info.status == "FINISHED"
-    assert run.data.tags.get("mlflow.source.git.commit") == tracking.git_commit(REPO)
+    assert run.info.status == "KILLED"
     ckpt = Path(run.data.tags["groove.checkpoint_dir"])
-    assert ckpt.parent == home / "checkpoints" and (ckpt / "2").is_dir()
-    jobs = ray_cli(head, "list")
-    assert "SUCCEEDED" in jobs.stdout
+    assert ckpt.parent == home / "checkpoints" and (ckpt / str(stopped_at)).is_dir()
+
+    out = submit("--resume", run.info.run_id, "--max-steps", str(stopped_at + 1))
+    assert "succeeded" in out and f"finished {stopped_at + 1} meta-steps" in out, out[-3000:]
+    (run,) = client.search_runs([client.get_experiment_by_name("groove-smoke").experiment_id])
+    assert run.info.status == "FINISHED" and (ckpt / str(stopped_at + 1)).is_dir()
+    assert run.data.tags.get("mlflow.source.git.commit") == tracking.git_commit(REPO)
+    assert "SUCCEEDED" in ray_cli(head, "list").stdout
 
 
 def test_client_without_the_token_is_refused(head, tmp_path):
