@@ -271,10 +271,11 @@ class MetaTrainer:
         ids = np.asarray(ids, np.int32).reshape(-1)
         if not ids.size:
             return cache
-        valid = np.ones(_bucket(ids.size), bool)
-        valid[ids.size:] = False
-        padded_ids = np.where(valid, pad_to(ids, valid), -1).astype(np.int32)
-        return self._cache_update(cache, padded_ids, pad_to(np.asarray(returns, np.float32).reshape(-1), valid))
+        padded_ids = np.full(_bucket(ids.size), -1, np.int32)
+        padded_ids[: ids.size] = ids
+        padded_returns = np.zeros(padded_ids.size, np.float32)
+        padded_returns[: ids.size] = np.asarray(returns, np.float32).reshape(-1)
+        return self._cache_update(cache, padded_ids, padded_returns)
 
     def cache_lookup(self, cache, ids) -> tuple[np.ndarray, np.ndarray]:
         """`antagonist_cache.lookup` of ``ids`` [n] (padded like `cache_update`): ``(mean

@@ -85,8 +85,9 @@ class RayEngine:
          gradient, its count, per-row metrics and those rows' returns;
       2. here: the gradients are averaged weighted by count, clipped, applied (Adam);
          one buffer call scores the ended lifetimes (antagonist returns from its
-         cache), reports them and hands out replacement levels; each learner draws
-         the fresh agents of its restarted rows from the core's per-row restart keys;
+         cache), reports them and hands out replacement levels, one per ended
+         lifetime; the new levels and the core's per-row restart keys go to each
+         learner with its next meta-step call, and it draws the fresh agents itself;
       3. the antagonists of the fresh levels are trained by the `Scorer` actors
          (`services.scorers`) while the learners run the next meta-steps; the buffer
          folds their returns into the cache in order, and a lookup waits only for a
@@ -136,8 +137,9 @@ class RayEngine:
         self.buffer = self._buffer_cls.remote(job.global_core(), self.scorers, share)
         ray.get([a.ready.remote() for a in (*self.learners, *self.scorers, self.buffer)])
         self._apply = jax.jit(self.trainer.apply_gradient)
-        # Calls not yet waited for (restarts, cache refreshes): (learner index or -1 for
-        # the buffer, object ref), so a failure names the actor that died.
+        # Calls not yet waited for (cache refreshes, a new learner's rows, restarts sent
+        # for a snapshot): (learner index or -1 for the buffer, object ref), so a
+        # failure names the actor that died.
         self._pending: list[tuple[int, object]] = []
         # Per learner, the restarts of its rows that travel with its next meta-step call
         # ("the replacement levels with its next step"): (rows, keys, levels).
@@ -338,7 +340,7 @@ class RayEngine:
             for i, (lr, sl, ek) in enumerate(zip(self.learners, self.slices, eval_keys))
         ]
         clock.tick("dispatch")
-        self._wait()  # last step's restarts and cache refreshes, overlapped with this step
+        self._wait()  # last step's cache refresh (and any new learner's rows), overlapped
         clock.tick("wait_previous")
         results = {}
         for i, ref in enumerate(refs):
