@@ -1,5 +1,5 @@
-# The CPU learning configuration: meta-trains on this 2-core CPU in about 20 minutes
-# (~800 meta-steps) to an η that beats the untrained one on held-out levels (see
+# The CPU learning configuration: meta-trains on an idle 2-core CPU in about 6 minutes
+# (800 meta-steps) to an η that beats the untrained one on held-out levels (see
 # experiments/cpu_learning.py and the core issue's note). Small grids (≤ 6×6, ≤ 3
 # objects, short episodes) keep tabular tables and lifetimes cheap; an LSTM of 64 units
 # and a 5× larger meta learning rate than the paper's suit the smaller network.
