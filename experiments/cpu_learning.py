@@ -65,8 +65,7 @@ def main():
         pickle.dump(jax.device_get(state.eta), f)
 
     levels = heldout.heldout_levels(args.heldout_levels, seed=1, dist=cfg.levels)
-    k = cfg.meta.num_inner_updates
-    max_updates = -(-cfg.levels.lifetime_range[1] // k) * k
+    max_updates = trainer.max_lifetime
     kw = dict(env=trainer.env, num_envs=cfg.meta.num_envs)
     t = time.time()
     untrained = heldout.evaluate(cfg.lpg, eta0, levels, args.agent_seeds, seed=7, max_updates=max_updates, **kw)

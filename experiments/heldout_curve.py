@@ -47,10 +47,9 @@ def main():
     for run in map(pathlib.Path, args.runs):
         summary = json.loads((run / "summary.json").read_text())
         cfg = cpu_config(summary["score"], summary["config"]["seed"])
-        env = MetaTrainer(cfg).env
+        trainer = MetaTrainer(cfg)
         levels = heldout.heldout_levels(args.heldout_levels, seed=summary["heldout"]["level_seed"], dist=cfg.levels)
-        k = cfg.meta.num_inner_updates
-        max_updates = -(-cfg.levels.lifetime_range[1] // k) * k
+        max_updates = trainer.max_lifetime
         for step in steps:
             if step == 0:
                 # The same initial η the run started from (its seed's first split).
@@ -61,7 +60,7 @@ def main():
                     continue
                 eta = pickle.loads(path.read_bytes())
             res = heldout.evaluate(cfg.lpg, eta, levels, args.agent_seeds, seed=7, max_updates=max_updates,
-                                   a2c_returns=a2c, env=env, num_envs=cfg.meta.num_envs)
+                                   a2c_returns=a2c, env=trainer.env, num_envs=cfg.meta.num_envs)
             a2c = res["a2c_returns"]
             row = {"run": str(run), "score": summary["score"], "meta_step": step, **res["aggregate"]}
             results.append(row)

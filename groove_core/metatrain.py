@@ -103,20 +103,29 @@ class MetaTrainState:
     lifetimes_ended: jax.Array  # int32 [] lifetimes completed so far
 
 
-def _bucket(n: int) -> int:
-    """Pad batch sizes to powers of two (≥ 4) so ragged batches compile a few times only."""
-    return max(4, 1 << (n - 1).bit_length())
+def _bucket(n: int, least: int = 4) -> int:
+    """Pad batch sizes to powers of two (≥ ``least``) so ragged batches compile a few
+    times only."""
+    return max(least, 1 << (n - 1).bit_length())
 
 
 def _take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
 
 
-def pad_rows(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pad_rows(idx: np.ndarray, least: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Row indices padded to a bucket size (repeating the first) and the valid mask."""
-    size = _bucket(idx.shape[0])
+    size = _bucket(idx.shape[0], least)
     padded = np.concatenate([idx, np.full(size - idx.shape[0], idx[0], idx.dtype)])
     return padded, np.arange(size) < idx.shape[0]
+
+
+def _pad_ids(ids) -> tuple[np.ndarray, np.ndarray]:
+    """Level ids [n] padded to a bucket size with id −1, which the antagonist cache skips
+    on update and misses on lookup, and the valid mask."""
+    ids = np.asarray(ids, np.int32).reshape(-1)
+    valid = np.arange(_bucket(max(ids.size, 1))) < ids.size
+    return np.where(valid, pad_to(ids, valid), -1).astype(np.int32), valid
 
 
 def pad_to(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -139,13 +148,14 @@ class MetaTrainer:
         self.optimizer = make_meta_optimizer(cfg.meta_lr, cfg.meta_clip)
         self.needs_antagonist = "antagonist_return" in self.score_fn.needs or cfg.track_normalized_return
         k = cfg.meta.num_inner_updates
-        max_lifetime = -(-cfg.levels.lifetime_range[1] // k) * k
+        # The longest lifetime a level can have, in whole meta-steps (as `generate` rounds).
+        self.max_lifetime = int(lt.lifetime_lengths(np.asarray(cfg.levels.lifetime_range[1]), k))
         antagonist_rule = _antagonist_rule(cfg.antagonist.algo)
         self.antagonist = Trainer(
             self.env,
             self.agent,
             antagonist_rule,
-            num_updates=max_lifetime,
+            num_updates=self.max_lifetime,
             num_envs=cfg.meta.num_envs,
             rollout_len=cfg.meta.rollout_len,
             num_eval_episodes=cfg.eval_episodes,
@@ -171,8 +181,7 @@ class MetaTrainer:
     def generate(self, key):
         """A fresh level whose lifetime is a whole number of meta-steps (K updates)."""
         level = sample_level(key, self.cfg.levels)
-        k = self.cfg.meta.num_inner_updates
-        return level.replace(lifetime=-(-level.lifetime // k) * k)
+        return level.replace(lifetime=lt.lifetime_lengths(level.lifetime, self.cfg.meta.num_inner_updates))
 
     def _meta_step_impl(self, eta, opt_state, lifetimes, key):
         grad, lifetimes, metrics, ended = lt.advance(
@@ -268,24 +277,17 @@ class MetaTrainer:
     def cache_update(self, cache, ids, returns):
         """`antagonist_cache.update` with ``ids``/``returns`` [n] padded to a bucket size by
         id −1 (which the update skips), so it compiles once per bucket, not per n."""
-        ids = np.asarray(ids, np.int32).reshape(-1)
-        if not ids.size:
+        padded, valid = _pad_ids(ids)
+        if not valid.any():
             return cache
-        padded_ids = np.full(_bucket(ids.size), -1, np.int32)
-        padded_ids[: ids.size] = ids
-        padded_returns = np.zeros(padded_ids.size, np.float32)
-        padded_returns[: ids.size] = np.asarray(returns, np.float32).reshape(-1)
-        return self._cache_update(cache, padded_ids, padded_returns)
+        return self._cache_update(cache, padded, pad_to(np.asarray(returns, np.float32).reshape(-1), valid))
 
     def cache_lookup(self, cache, ids) -> tuple[np.ndarray, np.ndarray]:
         """`antagonist_cache.lookup` of ``ids`` [n] (padded like `cache_update`): ``(mean
         [n], count [n])``, numpy."""
-        ids = np.asarray(ids, np.int32).reshape(-1)
-        size = _bucket(max(ids.size, 1))
-        padded = np.full(size, -1, np.int32)
-        padded[: ids.size] = ids
+        padded, valid = _pad_ids(ids)
         mean, count = self._cache_lookup(cache, padded)
-        return np.asarray(mean)[: ids.size], np.asarray(count)[: ids.size]
+        return np.asarray(mean)[valid], np.asarray(count)[valid]
 
     def _score_antagonists(self, key, cache, levels, ids, fresh: np.ndarray):
         """Train and cache the antagonist of every fresh level (``fresh`` bool [n])."""

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from groove_core.lpg import meta
-from groove_core.metatrain import MetaTrainConfig, trainer_for
+from groove_core.metatrain import MetaTrainConfig, pad_rows, trainer_for
 
 
 def _rows(tree, idx):
@@ -43,11 +43,9 @@ def _set_rows(tree, idx, values):
 
 
 def _pad_rows(idx: np.ndarray, *trees):
-    """``idx`` [n] and trees of [n, ...] rows padded to a power of two (≥ 1) by
-    repeating row 0."""
-    n = idx.shape[0]
-    size = 1 << (n - 1).bit_length()
-    take = np.concatenate([np.arange(n), np.zeros(size - n, np.int64)])
+    """``idx`` [n] and trees of [n, ...] rows padded to the core's bucket sizes (powers
+    of two, here ≥ 1: a learner's few ended rows need no more) by repeating row 0."""
+    take, _ = pad_rows(np.arange(idx.shape[0]), least=1)
     return (idx[take], *(jax.tree.map(lambda a: np.asarray(a)[take], t) for t in trees))
 
 
