@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from services import paths
-from services.errors import RuntimeFailure, UsageError
+from services.errors import RuntimeFailure, UsageError, logged_failure
 
 SUITE_CHOICES = ("gridworld", "minatar", "atari", "all")
 DEFAULT_SEEDS = {"gridworld": 5, "minatar": 16, "atari": 5}  # the paper: 16 agents per MinAtar game, 5 on Atari
@@ -279,12 +279,7 @@ def run(args) -> int:
     except (UsageError, RuntimeFailure):
         raise
     except Exception as e:  # a bug or an environment failing: one line, the traceback on disk
-        import traceback
-
-        log = paths.groove_home() / "metatest" / "error.log"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        log.write_text(traceback.format_exc())
-        raise RuntimeFailure(f"metatest failed: {' '.join(str(e).split())[:200]} (traceback in {log})") from None
+        raise logged_failure("metatest", e, paths.groove_home() / "metatest" / "error.log") from None
     finally:
         if client is not None and run_id is not None:
             try:

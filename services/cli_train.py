@@ -24,12 +24,11 @@ import socket
 import sys
 import threading
 import time
-import traceback
 import warnings
 from pathlib import Path
 
 from services import config, paths
-from services.errors import RuntimeFailure, UsageError
+from services.errors import RuntimeFailure, UsageError, logged_failure
 
 
 def add_parser(sub) -> None:
@@ -320,9 +319,7 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
         status, code = "KILLED", 130
         raise
     except Exception as e:
-        log = ckpt_dir / "error.log"
-        log.write_text(traceback.format_exc())
-        raise RuntimeFailure(f"training failed: {' '.join(str(e).split())[:200]} (traceback in {log})") from None
+        raise logged_failure("training", e, ckpt_dir / "error.log") from None
     finally:
         restore_sigint()
         with warnings.catch_warnings():

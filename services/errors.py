@@ -28,3 +28,14 @@ def check_writable(flag: str, file: str) -> Path:
     if not os.access(parent, os.W_OK):
         raise UsageError(f"{flag} {file}: directory {str(parent)!r} is not writable")
     return path
+
+
+def logged_failure(what: str, error: BaseException, log: Path) -> RuntimeFailure:
+    """A one-line RuntimeFailure for an unexpected ``error`` while ``what`` ran, with the
+    traceback being handled written to ``log`` (the line says where). Call it inside the
+    ``except`` block and raise what it returns ``from None``."""
+    import traceback
+
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_text(traceback.format_exc())
+    return RuntimeFailure(f"{what} failed: {' '.join(str(error).split())[:200]} (traceback in {log})")
