@@ -1,9 +1,15 @@
-"""Shared checks for tests that drive the `groove` CLI in-process."""
+"""Shared checks for tests that drive the `groove` CLI, in-process or as the installed
+console script."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 from services.cli import main
 
@@ -41,3 +47,30 @@ def set_groove_home(path):
             os.environ["GROOVE_HOME"] = old
 
     return restore
+
+
+def signal_console_train(args, ready, sig, env=None, timeout: float = 300):
+    """Run the installed ``groove train *args`` until ``ready()`` (polled while it runs;
+    at most 600 s), then send it ``sig``. ``(returncode, stdout, stderr)``; fails if it
+    ended before it was ready."""
+    import jax
+
+    exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
+    env = {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
+        "PYTHONUNBUFFERED": "1",
+        **(env or {}),
+    }
+    proc = subprocess.Popen([exe, "train", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and proc.poll() is None and not ready():
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc.returncode, out, err

@@ -10,12 +10,7 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -25,6 +20,8 @@ from groove_core.curriculum import antagonist_cache
 from groove_core.metatrain import trainer_for
 from services import checkpoints, config, paths
 from services.checkpoints import Checkpointer
+
+from cli_checks import signal_console_train
 
 
 @pytest.fixture(scope="module")
@@ -196,29 +193,13 @@ def test_sigkilled_train_resumes_from_the_last_complete_checkpoint(ray_cluster, 
 
     uri = paths.sqlite_uri(tmp_path / "mlflow.db")
     ckpt = tmp_path / "ckpt"
-    exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
-    env = {
-        **os.environ,
-        "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
-        "PYTHONUNBUFFERED": "1",
-    }
     address = ray_cluster.get_runtime_context().gcs_address
-    proc = subprocess.Popen(
-        [exe, "train", "--preset", "smoke", "--max-steps", "100000", "-o", "checkpoint_every=2",
+    code, out, _ = signal_console_train(
+        ["--preset", "smoke", "--max-steps", "100000", "-o", "checkpoint_every=2",
          "--address", address, "--tracking-uri", uri, "--checkpoint-dir", str(ckpt)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        ready=lambda: (ckpt / "2").is_dir(), sig=signal.SIGKILL, timeout=60,
     )
-    try:
-        deadline = time.monotonic() + 600
-        while time.monotonic() < deadline and proc.poll() is None and not (ckpt / "2").is_dir():
-            time.sleep(0.2)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGKILL)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    assert code == -signal.SIGKILL
     run_id = re.search(r"MLflow run ([0-9a-f]{32})", out).group(1)
     last = Checkpointer(ckpt).steps()[-1]
     assert last >= 2

@@ -9,13 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import re
-import shutil
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import jax
@@ -28,7 +23,7 @@ from services import checkpoints, config, paths
 from services.checkpoints import Checkpointer
 from services.cli import main
 
-from cli_checks import one_line_error
+from cli_checks import one_line_error, signal_console_train
 
 REQUIRED_METRICS = (
     "meta/loss",
@@ -190,35 +185,17 @@ def test_console_script_stops_cleanly_on_sigint(store, ray_cluster, tmp_path):
     """The installed `groove` joins the session's cluster, and Ctrl-C (SIGINT) ends it with
     exit 130 after checkpointing the step in flight; the run is marked KILLED."""
     uri, client = store
-    exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
-    env = {
-        **os.environ,
-        "GROOVE_HOME": str(tmp_path / "home"),
-        "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
-        "PYTHONUNBUFFERED": "1",
-    }
     address = ray_cluster.get_runtime_context().gcs_address
     ckpt = tmp_path / "ckpt"
-    proc = subprocess.Popen(
-        [exe, "train", "--preset", "smoke", "--max-steps", "100000", "--address", address,
+    # Step 0 is checkpointed before the first meta-step, with the handler in place; wait
+    # for meta-steps to go by, then interrupt.
+    code, out, err = signal_console_train(
+        ["--preset", "smoke", "--max-steps", "100000", "--address", address,
          "--tracking-uri", uri, "--checkpoint-dir", str(ckpt)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        ready=lambda: (ckpt / "0").is_dir() and (ckpt / "3").is_dir(), sig=signal.SIGINT,
+        env={"GROOVE_HOME": str(tmp_path / "home")},
     )
-    try:
-        # Step 0 is checkpointed before the first meta-step, with the handler in place;
-        # wait for meta-steps to go by, then interrupt.
-        deadline = time.monotonic() + 600
-        while time.monotonic() < deadline and proc.poll() is None:
-            if (ckpt / "0").is_dir() and (ckpt / "3").is_dir():
-                break
-            time.sleep(0.5)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, err
+    assert code == 130, err
     assert "Traceback" not in err and "interrupted" in err
     run_id, where = started(out)
     assert where == ckpt.resolve()
