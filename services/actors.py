@@ -1,86 +1,58 @@
-"""Ray actors of meta-training: thin holders of state that call `groove_core`.
+"""Ray actors of meta-training: thin holders of state that call `groove_core`'s phases.
 
-`LearnerWorker` holds one slice of the lifetimes — the agents (θ, optimiser states,
-envs) and their levels — and runs the jitted meta-gradient on it. Per meta-step it gets
-η (once, through the object store), the per-lifetime keys of its rows and which of its
-rows end this step, and returns the *mean* meta-gradient of its rows with their count
-(so the coordinator can weight by lifetimes), per-lifetime metrics, and the evaluation
-of the rows that ended (final, random-policy and optimal returns, from keys the
-coordinator hands it). Restarted rows get new levels and the
-keys of their fresh agents, which the learner draws itself (agents never travel for a
-restart).
+`LearnerWorker` holds the lifetimes of global rows ``offset … offset+B−1`` (agents,
+levels, ages) and runs the core's learner phase on them. Per meta-step it gets η
+(once, through the object store), the step key, and the `Restarts` record of the last
+step's curriculum phase (straight from the buffer actor's object); it applies the
+restarts of its rows, runs the phase, and returns a small summary (summed meta-gradient,
+count, per-row metrics) to the coordinator and its `Ended` record, as a separate object,
+for the buffer actor.
 
-`LevelBufferWorker` holds the one global PLR buffer and the antagonist cache; it takes
-the scores of ended lifetimes, hands out replacement levels (replayed or freshly
-generated) and has the antagonist of every fresh level trained by the scorer pool
-(`services.scorers`) from the moment it is handed out.
+`LevelBufferWorker` holds the one global PLR buffer (with the in-flight record) and the
+antagonist cache; one call per step runs the curriculum phase on the learners' `Ended`
+records and starts the scorers on the handed-out levels (`services.scorers`).
 
 Both are plain classes (testable in-process); `learner_actor` and `level_buffer_actor`
-wrap them as Ray actors with the right resources. All randomness arrives as keys from
-the coordinator, so results never depend on which actor ran first.
+wrap them as Ray actors with the right resources. All randomness arrives as keys, and
+every per-row draw is keyed by the global row, so results never depend on which actor
+ran first or how the rows are split.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from groove_core.lpg import meta
-from groove_core.metatrain import MetaTrainConfig, pad_rows, trainer_for
-
-
-def _rows(tree, idx):
-    return jax.tree.map(lambda a: a[idx], tree)
-
-
-def _set_rows(tree, idx, values):
-    return jax.tree.map(lambda a, v: a.at[idx].set(v), tree, values)
-
-
-def _pad_rows(idx: np.ndarray, *trees):
-    """``idx`` [n] and trees of [n, ...] rows padded to the core's bucket sizes (powers
-    of two, here ≥ 1: a learner's few ended rows need no more) by repeating row 0."""
-    take, _ = pad_rows(np.arange(idx.shape[0]), least=1)
-    return (idx[take], *(jax.tree.map(lambda a: np.asarray(a)[take], t) for t in trees))
+from groove_core import lifetimes as lt
+from groove_core import step_metrics
+from groove_core.metatrain import MetaTrainConfig, trainer_for
+from groove_core.phases import merge_ended
+from services.ray_runtime import actor_env
 
 
 class LearnerWorker:
-    """One learner: a slice of B lifetimes of a `MetaTrainConfig` (``num_lifetimes`` = B)."""
+    """One learner: rows ``offset … offset+size−1`` of a run of ``cfg.num_lifetimes``."""
 
-    def __init__(self, cfg: MetaTrainConfig, shard: bool = True):
+    def __init__(self, cfg: MetaTrainConfig, offset: int, size: int, shard: bool = True):
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        self.cfg = cfg
-        trainer = trainer_for(cfg)
-        env, agent, rule, mcfg = trainer.env, trainer.agent, trainer.rule, cfg.meta
+        self.cfg, self.offset, self.size = cfg, offset, size
+        self.phase = trainer_for(cfg).learner
         # A learner that sees several devices (an actor given several GPUs, or CPU devices
-        # forced by XLA_FLAGS) splits its B lifetimes over all of them: the lifetime axis
-        # of agents, levels and keys sharded, η replicated; XLA turns the mean over
-        # lifetimes into a cross-device reduction. B must divide evenly.
+        # forced by XLA_FLAGS) splits its rows over all of them: the lifetime axis
+        # sharded, η replicated; XLA turns the sum over lifetimes into a cross-device
+        # reduction. The rows must divide evenly.
         devices = jax.devices()
         self.mesh = None
-        if shard and len(devices) > 1 and cfg.num_lifetimes % len(devices) == 0:
+        if shard and len(devices) > 1 and size % len(devices) == 0:
             self.mesh = Mesh(np.array(devices), ("lifetimes",))
             self._row_sharding = NamedSharding(self.mesh, PartitionSpec("lifetimes"))
             self._replicated = NamedSharding(self.mesh, PartitionSpec())
-        self._grad = jax.jit(
-            lambda eta, agents, levels, keys: meta.batched_meta_gradient(eta, agents, levels, keys, env, agent, rule, mcfg)
-        )
-        # θ ~ p(θ), optimiser and env states of fresh lifetimes, one key and level per row:
-        # per row what the core's `lifetimes.restart` draws for it.
-        self._fresh = jax.jit(jax.vmap(lambda k, lv: meta.init_agent_state(k, env, agent, rule, lv, mcfg)))
-        self._scatter = jax.jit(_set_rows)
-        # `MetaTrainer.evaluate_ended` row by row, from each row's own keys.
-        self._evaluate = jax.jit(jax.vmap(trainer.evaluate_row))
-        self.agents: meta.AgentState | None = None  # [B, ...]
-        self.levels: Any = None  # [B, ...]
+        self.life: lt.Lifetimes | None = None
         self._faults: list[str] = []
-        self._restart_s = 0.0  # jitted restart work since the last meta-step
 
     def ready(self) -> bool:
         return True
@@ -108,88 +80,80 @@ class LearnerWorker:
         """[B, ...] arrays onto the device(s): split over the lifetime axis when sharded."""
         return jax.device_put(tree, self._row_sharding) if self.mesh is not None else jax.device_put(tree)
 
-    def set_lifetimes(self, agents, levels) -> None:
-        self.agents, self.levels = self._put_rows(agents), self._put_rows(levels)
+    # -- state ----------------------------------------------------------------------------
 
-    def init_lifetimes(self, keys, levels) -> None:
-        """All B rows fresh: agents from ``keys`` (uint32 [B, 2]) on ``levels`` ([B, ...])."""
+    def set_lifetimes(self, life: lt.Lifetimes) -> None:
+        self.life = self._put_rows(life)
+
+    def start_fresh(self, restarts: lt.Restarts) -> None:
+        """Every row fresh (a replacement for a learner that died): ``restarts`` holds an
+        entry for each of this learner's rows."""
+        rows, valid = np.asarray(restarts.rows), np.asarray(restarts.valid)
+        mine = valid & (rows >= self.offset) & (rows < self.offset + self.size)
+        order = np.nonzero(mine)[0][np.argsort(rows[mine])]
+        if order.size != self.size:
+            raise ValueError(f"a fresh start needs all {self.size} rows, got {order.size}")
+        levels = jax.tree.map(lambda a: np.asarray(a)[order], restarts.levels)
+        ph = self.phase
+        # A placeholder batch on the right levels; the restart then draws every agent
+        # from the restart key, as for any other restarted row.
+        life = lt.init(restarts.key, levels, np.asarray(restarts.level_ids)[order], ph.env, ph.agent, ph.rule,
+                       ph.meta_cfg, stagger=False)
+        self.life = self._put_rows(ph.restart(life, restarts, self.offset))
+
+    def lifetimes(self) -> lt.Lifetimes:
+        return jax.device_get(self.life)
+
+    def live(self):
+        """``(level_ids [B], levels [B, ...])`` this learner's rows hold now."""
+        return jax.device_get((self.life.level_ids, self.life.levels))
+
+    def restart(self, restarts: lt.Restarts | None) -> None:
+        self.life = self.phase.restart(self.life, restarts, self.offset)
+
+    # -- the learner phase ----------------------------------------------------------------
+
+    def step(self, eta, key, restarts: lt.Restarts | None = None):
+        """Apply last step's ``restarts`` to this learner's rows, then the core's learner
+        phase. Returns ``(summary, ended)``: summary = summed gradient, count, per-row
+        metrics [B], the number of rows that ended, and the seconds of jitted work (for
+        the coordinator-overhead figure); ``ended`` (an `Ended`, or None) goes on to the
+        buffer actor without passing through the coordinator."""
         t0 = time.perf_counter()
-        self.levels = self._put_rows(levels)
-        self.agents = jax.block_until_ready(self._fresh(self._put_rows(np.asarray(keys)), self.levels))
-        self._restart_s += time.perf_counter() - t0
-
-    def get_agents(self):
-        return jax.device_get(self.agents)
-
-    def meta_step(self, eta, keys, ending, eval_keys=None, restart=None) -> dict:
-        """K updates of every row driven by ``eta``; ``keys`` uint32 [B, 2] per-row keys,
-        ``ending`` bool [B] rows whose lifetime ends with this step, and for those rows
-        (in row order) ``eval_keys = (agent keys, random-policy keys)``, uint32 [n, 2]
-        each: the keys the core's evaluation gives them. The ended rows are evaluated
-        here, so their agents never travel. ``restart``: the `restart` arguments of rows
-        that ended last step, applied first (one call per step instead of two)."""
-        if restart is not None:
-            self.restart(*restart)
-        t0 = time.perf_counter()
+        self.restart(restarts)
         if self.mesh is not None:
-            eta, keys = jax.device_put(eta, self._replicated), self._put_rows(np.asarray(keys))
-        grad, self.agents, metrics = self._grad(eta, self.agents, self.levels, jnp.asarray(keys))
-        idx = np.nonzero(np.asarray(ending))[0]
-        ended = None
-        if idx.size:
-            pidx, k_agent, k_random = _pad_rows(idx, *eval_keys)
-            out = self._evaluate(
-                jnp.asarray(k_agent), jnp.asarray(k_random), _rows(self.agents.params, pidx), _rows(self.levels, pidx)
-            )
-            final, rand, opt = (np.asarray(x)[: idx.size] for x in jax.device_get(out))
-            ended = {"final": final, "random": rand, "optimal": opt}
-        jax.block_until_ready((grad, self.agents, metrics))
-        # The jitted work alone (meta-gradient, evaluation, the restarts before them),
-        # for the coordinator-overhead figure.
-        seconds = time.perf_counter() - t0 + self._restart_s
-        self._restart_s = 0.0
+            eta = jax.device_put(eta, self._replicated)
+        grad, count, metrics, ended, self.life = self.phase.step(eta, self.life, key, self.offset)
+        jax.block_until_ready((grad, self.life))
+        seconds = time.perf_counter() - t0
         if self._faults:
             self._faults.pop(0)
-            grad = jax.tree.map(lambda g: jnp.full_like(g, jnp.nan), grad)
-        return {
-            "grad": jax.device_get(grad),  # mean over this learner's rows
-            "count": int(keys.shape[0]),
+            grad = jax.tree.map(lambda g: g * np.nan, grad)
+        summary = {
+            "grad": jax.device_get(grad),
+            "count": count,
+            "metrics": jax.device_get(metrics),
+            "ended": 0 if ended is None else ended.num,
             "seconds": seconds,
-            "metrics": jax.device_get(metrics),  # per row, [B]
-            "ended": ended,  # final/random/optimal returns of the ended rows, in row order
         }
-
-    def restart(self, idx, keys, levels) -> None:
-        """Rows ``idx`` (int [n]) start over: fresh agents drawn here from ``keys``
-        (uint32 [n, 2], the rows' keys of the core's restart) on new ``levels`` ([n, ...]).
-        Padded to a power of two by repeating the first row (an identical write), so
-        few shapes compile; no agent ever crosses the network for a restart."""
-        t0 = time.perf_counter()
-        idx, keys, levels = _pad_rows(np.asarray(idx), np.asarray(keys), levels)
-        levels = jax.device_put(levels)
-        fresh = self._fresh(jnp.asarray(keys), levels)
-        self.agents = self._scatter(self.agents, jnp.asarray(idx), fresh)
-        self.levels = self._scatter(self.levels, jnp.asarray(idx), levels)
-        jax.block_until_ready((self.agents, self.levels))
-        self._restart_s += time.perf_counter() - t0
+        return summary, None if ended is None else jax.device_get(ended)
 
 
 class LevelBufferWorker:
-    """The global PLR buffer and antagonist cache of a run with ``cfg.num_lifetimes`` = L
-    lifetimes in all; the methods are the curriculum half of `MetaTrainer.step`.
+    """The global PLR buffer and antagonist cache of a run of ``cfg.num_lifetimes``.
 
-    The cache is a `ScoreBook`: antagonists of fresh levels are trained by the
-    ``scorers`` (Ray `Scorer` actors; none: in this process, at once) from the moment
-    the levels are handed out, and their returns folded in in order; `lookup` waits
-    only for a score that is not in yet.
+    The cache is a `ScoreBook`: antagonists of handed-out levels are trained by the
+    ``scorers`` (Ray `Scorer` actors; none: in this process, at once) and their returns
+    folded in in order; a lookup waits only for a score that is not in yet.
     """
 
     def __init__(self, cfg: MetaTrainConfig, scorers: list | None = None, scorer_cpus: float = 1.0):
         from services import scorers as sc
 
         self.trainer = trainer_for(cfg)
+        self.curriculum = self.trainer.curriculum
         pool = sc.RayPool(cfg, scorers, scorer_cpus) if scorers else sc.LocalPool(cfg)
-        self.book = sc.ScoreBook(self.trainer, pool)
+        self.book = sc.ScoreBook(self.curriculum, pool)
         self.buffer = None
 
     def ready(self) -> bool:
@@ -205,47 +169,51 @@ class LevelBufferWorker:
     def get_state(self):
         return jax.device_get((self.buffer, self.book.cache()))
 
-    def lookup(self, ids):
-        return self.book.lookup(ids)
+    def restore(self, saved, live_ids, live_levels, next_id: int, key) -> None:
+        """Start again from a checkpoint's ``saved = (buffer, cache)``, with the in-flight
+        record the learners hold now (``live_ids`` [L] and their levels), ids handed out
+        since never reused (``next_id``), and the antagonists of live levels the cache
+        lacks trained again (``key``)."""
+        buffer, cache = saved
+        buffer = buffer.replace(live_ids=np.asarray(live_ids, np.int32),
+                                next_id=np.int32(max(int(buffer.next_id), next_id)))
+        self.set_state(buffer, cache)
+        ids = np.asarray(live_ids)
+        missing = self.curriculum.cache_lookup(self.book.cache(), ids)[1] == 0
+        if self.curriculum.needs_antagonist and missing.any():
+            rows = np.arange(ids.size, dtype=np.int32)
+            again = lt.Restarts(rows=rows, valid=missing, levels=live_levels, level_ids=ids, key=key)
+            self.book.refresh(key, self.curriculum.keep_ids(self.buffer), again, np.zeros(ids.size, bool))
 
-    def score_report_sample(self, key, levels, ids, valid, draw, final, optimal, pvl, l1):
-        """One call for the curriculum half of a step: score the ended lifetimes (the
-        ``valid`` rows of the padded ``levels``/``ids``; their returns and value-loss
-        statistics [n]) against the cached antagonist returns — waiting only for a
-        score not in yet — report them, and draw a level for each ``draw`` entry of the
-        padded list of restarting rows ([P'] bool). Returns ``(new_levels [P'],
-        replayed [P'], new_ids [P'], stats, antagonist [n], count [n], scores [n])``."""
-        valid = np.asarray(valid)
-        if valid.any():
-            ant, count = self.book.lookup(np.asarray(ids)[valid])
-        else:
-            ant, count = np.zeros(0, np.float32), np.ones(0, np.int32)
-        self.buffer, level_scores, new_levels, replayed, new_ids = self.trainer.score_report_sample(
-            key, self.buffer, levels, ids, valid, final, optimal, ant, count, pvl, l1, draw
-        )
-        return (*jax.device_get((new_levels, replayed, new_ids)), self.stats(), ant, count, level_scores)
-
-    def refresh_cache(self, key, live_ids, new_levels, new_ids, fresh) -> None:
-        """Forget antagonists of levels no longer live; start training those of fresh
-        levels (returns at once)."""
-        self.book.refresh(key, np.asarray(self.buffer.ids), live_ids, new_levels, new_ids, fresh)
+    def curriculum_step(self, key, antagonist_key, lost_rows, *parts):
+        """One call for the curriculum half of a step: the curriculum phase on the
+        learners' `Ended` records (``parts``) and the ``lost_rows`` of learners that
+        died, then the antagonists of the handed-out levels started. Returns
+        ``(restarts, report)``: the `Restarts` for the learners (None when no row
+        restarts), and the ended rows' ``metrics``, the buffer's and the scorers'
+        ``stats``, the count of ``evaluated`` rows and the ``next_id`` of a fresh level."""
+        ended = merge_ended(parts, lost_rows, jax.tree.map(lambda a: a[0], self.buffer.levels))
+        report = {"metrics": {}, "evaluated": 0}
+        restarts = None
+        if ended is not None:
+            ids = np.asarray(ended.level_ids)[np.asarray(ended.report)]
+            self.book.lookup(ids)  # waits for any of their scores still being trained
+            self.buffer, restarts, outcome = self.curriculum.phase(self.buffer, self.book.current(), ended, key)
+            self.book.refresh(antagonist_key, self.curriculum.keep_ids(self.buffer), restarts, outcome["replayed"])
+            report["metrics"] = step_metrics.ended(ended, outcome, self.curriculum.needs_antagonist)
+            report["evaluated"] = int(np.asarray(ended.evaluated).sum())
+            restarts = jax.device_get(restarts)
+        report["stats"] = self.stats()
+        report["next_id"] = int(self.buffer.next_id)
+        return restarts, report
 
     def stats(self) -> dict:
-        out = self.trainer.buffer_metrics(self.buffer)
+        out = step_metrics.buffer(self.buffer)
         out["scorer/waits"] = self.book.waits
         out["scorer/wait_s"] = self.book.wait_s
         out["scorer/in_flight"] = self.book.in_flight
         out["scorer/replaced"] = getattr(self.book.pool, "replaced", 0)
         return out
-
-
-def actor_env() -> dict:
-    """Environment of actor processes: the same persistent compile cache as the driver."""
-    env = {}
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir
-    if cache:
-        env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-    return env
 
 
 def learner_actor(use_gpu: bool, cpus: float):
@@ -262,4 +230,3 @@ def level_buffer_actor(cpus: float):
     import ray
 
     return ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(LevelBufferWorker)
-

@@ -17,7 +17,6 @@ the previous checkpoint is used, with a `CheckpointWarning`.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import warnings
 from dataclasses import dataclass
@@ -30,7 +29,13 @@ import orbax.checkpoint as ocp
 
 from services.errors import RuntimeFailure
 
-FORMAT_VERSION = 1
+# 2: the meta-step's phases (per-row keys by global row, the buffer's in-flight record,
+# Lifetimes.full); a version-1 checkpoint is refused with one line.
+FORMAT_VERSION = 2
+
+
+class FormatMismatch(ValueError):
+    """A checkpoint written by a groove with another checkpoint format."""
 
 
 class CheckpointWarning(UserWarning):
@@ -54,17 +59,13 @@ def state_checksum(tree) -> str:
     return h.hexdigest()
 
 
-def abstract_state(trainer):
-    """The `MetaTrainState` structure (shapes, dtypes) of ``trainer``'s config, without
-    running anything: `jax.eval_shape` of its ``init``.
+def abstract_state(job):
+    """The `MetaTrainState` structure (shapes, dtypes) of a run of ``job`` (a
+    `TrainJobConfig`), computing nothing: all N·B lifetimes, whatever the number of
+    learners. Training, resuming, meta-testing and exporting η all restore with it."""
+    from groove_core.metatrain import trainer_for
 
-    ``init`` trains the antagonists of the first levels on the host (numpy between jits),
-    which tracing cannot do; scoring only fills the cache's fixed-shape arrays, so a copy
-    of the trainer that skips it traces to the same structure.
-    """
-    shadow = copy.copy(trainer)
-    shadow._score_antagonists = lambda key, cache, *args: cache
-    return jax.eval_shape(shadow.init)
+    return trainer_for(job.global_core()).abstract_state()
 
 
 class Checkpointer:
@@ -113,7 +114,7 @@ class Checkpointer:
         meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         version = meta.get("format_version")
         if version != FORMAT_VERSION:
-            raise ValueError(f"format version {version!r}, this groove reads {FORMAT_VERSION}")
+            raise FormatMismatch(f"format version {version!r}, this groove reads {FORMAT_VERSION}")
         if meta.get("step") != step:
             raise ValueError(f"meta says step {meta.get('step')!r}")
         return meta
@@ -148,9 +149,13 @@ class Checkpointer:
         if not steps:
             raise RuntimeFailure(f"no checkpoint in {self.directory}")
         problems = []
+        versions = set()
         for step in reversed(steps):
             try:
                 value = load(step)
+            except FormatMismatch as e:  # not damage: a format this groove does not read
+                versions.add(str(e))
+                continue
             except Exception as e:  # orbax raises many kinds on damaged files
                 reason = " ".join(str(e).split())[:200] or type(e).__name__
                 problems.append(f"step {step}: {reason}")
@@ -161,6 +166,11 @@ class Checkpointer:
                 )
                 continue
             return step, value
+        if versions and not problems:
+            raise RuntimeFailure(
+                f"the checkpoints in {self.directory} were written by another version of groove "
+                f"({'; '.join(sorted(versions))}); continue the run with that version, or start a new one"
+            )
         raise RuntimeFailure(f"no usable checkpoint in {self.directory} ({'; '.join(problems)})")
 
 

@@ -277,7 +277,7 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
         }
         engine = None
         if config.use_ray_learners(job, use_gpu):
-            from services.coordinator import RayEngine
+            from services.ray_engine import RayEngine
 
             engine = RayEngine(job, use_gpu)
             _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")

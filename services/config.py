@@ -226,6 +226,7 @@ def validate(cfg: TrainJobConfig) -> None:
         "lpg.embed_width",
         "curriculum.capacity",
         "antagonist.seeds",
+        "antagonist.max_seeds",
         "num_learners",
         "lifetimes_per_learner",
         "num_scorers",
@@ -254,6 +255,12 @@ def validate(cfg: TrainJobConfig) -> None:
         _in_range(cfg, key, 0.0, math.inf, hi_open=True)
     _choice(cfg, "curriculum.score", tuple(SCORE_FUNCTIONS))
     _choice(cfg, "antagonist.algo", ("a2c", "ppo"))
+    if cfg.antagonist.max_seeds < cfg.antagonist.seeds:
+        raise UsageError(
+            f"config key 'antagonist.max_seeds' {cfg.antagonist.max_seeds} is below 'antagonist.seeds' {cfg.antagonist.seeds}"
+        )
+    if cfg.curriculum.min_fill is not None:
+        _in_range(cfg, "curriculum.min_fill", 0.0, 1.0)
     _choice(cfg, "lpg.cell", ("lstm", "gru"))
     _choice(cfg, "lpg.optimizer", ("sgd", "adam"))
     _choice(cfg, "learner_device", LEARNER_DEVICES)

@@ -116,13 +116,12 @@ class Source:
 
 def load_checkpoint(directory: str | Path) -> Source:
     """η (and the rule it drives) from the newest intact checkpoint of a training run."""
-    from groove_core.metatrain import trainer_for
     from services import checkpoints, config
 
     ckpt = checkpoints.Checkpointer(directory)
     meta = ckpt.latest_meta()
     job = config.from_dict(meta["config"])
-    restored = ckpt.restore(checkpoints.abstract_state(trainer_for(job.core())))
+    restored = ckpt.restore(checkpoints.abstract_state(job))
     return Source(
         rule=job.lpg,
         eta=restored.state.eta,

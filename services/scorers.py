@@ -4,19 +4,20 @@ V_φ(antagonist) of a level does not depend on η, so it can be trained the mome
 level is handed out, by `Scorer` actors, while the learners run the next meta-steps;
 a lifetime lasts many meta-steps, so the score is normally there long before it is
 needed. The cache it lands in (the core's `AntagonistCache`) is a deterministic
-function of the *sequence* of refreshes (prune to the live ids, then fold in the fresh
-levels' returns: the core's ``MetaTrainer.refresh_cache``), and its LRU clock makes the
-order matter. So `ScoreBook` keeps the refreshes as a queue and applies them strictly
-in the order they were made, each as soon as its returns are in (or when someone needs
-them): a lookup waits only for the refreshes up to the last one that holds one of the
-asked ids, and only if their returns are not ready yet; a snapshot applies everything.
-Timing changes when the cache is updated, never what it holds when it is read, so a
-run with scorers equals the single-process run and resumes exactly.
+function of the *sequence* of refreshes (prune to the ids still stored or in flight,
+then fold in the handed-out levels' runs: the core's `Curriculum.score_handed_out`), and
+its LRU clock makes the order matter. So `ScoreBook` keeps the refreshes as a queue and
+applies them strictly in the order they were made, each as soon as its returns are in
+(or when someone needs them): a lookup waits only for the refreshes up to the last one
+that holds one of the asked ids, and only if their returns are not ready yet; a snapshot
+applies everything. How many runs a refresh asks for depends on the seeds already
+cached, never on their returns, so the book keeps that count itself (``_seeds``) and
+decides at once. Timing changes when the cache is updated, never what it holds when it
+is read, so a run with scorers equals the single-process run and resumes exactly.
 
 Each refresh is one job for one scorer, with the core's own batching and keys
-(``MetaTrainer.antagonist_returns(key, fresh levels)``: the same padded batch, the same
-key per level and seed), so the numbers are the core's, bit for bit. A scorer that dies
-is replaced and its job run again (same key, same levels, same numbers).
+(`Curriculum.antagonist_returns`), so the numbers are the core's, bit for bit. A scorer
+that dies is replaced and its job run again (same key, same levels, same numbers).
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from groove_core.curriculum import antagonist_cache
-from groove_core.metatrain import MetaTrainConfig, MetaTrainer, _take, trainer_for
+from groove_core.curriculum.curriculum import Curriculum
+from groove_core.metatrain import MetaTrainConfig, trainer_for
+from groove_core.phases import take
+from services.ray_runtime import actor_env
 
 
 # Scorers run at this niceness: their work has many meta-steps of slack (a level's
@@ -45,12 +47,12 @@ SCORER_NICENESS = 10
 
 
 class Scorer:
-    """Trains antagonists: one job = the fresh levels of one refresh."""
+    """Trains antagonists: one job = the handed-out levels of one refresh."""
 
     def __init__(self, cfg: MetaTrainConfig, niceness: int = 0):
         if niceness:
             os.nice(niceness)
-        self.trainer = trainer_for(cfg)
+        self.curriculum = trainer_for(cfg).curriculum
 
     def ready(self) -> bool:
         return True
@@ -58,16 +60,15 @@ class Scorer:
     def pid(self) -> int:
         return os.getpid()
 
-    def score(self, key, levels) -> np.ndarray:
-        """Antagonist returns of ``levels`` ([n, ...] → float32 [n]), mean over seeds."""
-        return np.asarray(self.trainer.antagonist_returns(jnp.asarray(key), levels), np.float32)
+    def score(self, key, levels, seeds) -> np.ndarray:
+        """Returns of ``seeds[i]`` antagonist runs on each of ``levels`` ([n, ...]) →
+        float32 [Σ seeds]."""
+        return self.curriculum.antagonist_returns(key, levels, np.asarray(seeds))
 
 
 def start_scorer(cfg: MetaTrainConfig, cpus: float):
     """A `Scorer` actor with ``cpus`` CPUs, at `SCORER_NICENESS`."""
     import ray
-
-    from services.actors import actor_env
 
     cls = ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(Scorer)
     return cls.remote(cfg, SCORER_NICENESS)
@@ -79,13 +80,13 @@ class LocalPool:
     def __init__(self, cfg: MetaTrainConfig):
         self._scorer = Scorer(cfg)
 
-    def submit(self, key, levels):
-        return self._scorer.score(key, levels)
+    def submit(self, job):
+        return self._scorer.score(*job)
 
     def ready(self, handle) -> bool:
         return True
 
-    def result(self, handle, key, levels) -> np.ndarray:
+    def result(self, handle, job) -> np.ndarray:
         return handle
 
 
@@ -100,10 +101,10 @@ class RayPool:
         self._next = 0
         self.replaced = 0
 
-    def submit(self, key, levels):
+    def submit(self, job):
         i = self._next % len(self.scorers)
         self._next += 1
-        return i, self.scorers[i].score.remote(key, levels)
+        return i, self.scorers[i].score.remote(*job)
 
     def ready(self, handle) -> bool:
         import ray
@@ -111,7 +112,7 @@ class RayPool:
         done, _ = ray.wait([handle[1]], timeout=0)
         return bool(done)
 
-    def result(self, handle, key, levels) -> np.ndarray:
+    def result(self, handle, job) -> np.ndarray:
         import ray
 
         i, ref = handle
@@ -125,16 +126,15 @@ class RayPool:
                     pass
                 self.scorers[i] = start_scorer(self.cfg, self.cpus)
                 self.replaced += 1
-                ref = self.scorers[i].score.remote(key, levels)
+                ref = self.scorers[i].score.remote(*job)
 
 
 @dataclasses.dataclass
 class _Refresh:
     seq: int
-    keep: np.ndarray  # int32 [k]: ids that stay (stored + live)
-    ids: np.ndarray | None  # int32 [f]: fresh levels scored by this refresh
-    key: Any = None
-    levels: Any = None  # [f, ...] the fresh levels (kept to rerun the job)
+    keep: np.ndarray  # int32 [k]: ids that stay (stored + in flight)
+    ids: np.ndarray | None  # int32 [Σ seeds]: the level of each run of this refresh
+    job: tuple | None = None  # (key, levels, seeds): kept to rerun it
     handle: Any = None
 
 
@@ -142,38 +142,47 @@ class ScoreBook:
     """The antagonist cache of a run, with its refreshes queued in order (see the module
     docstring). ``pool`` is a `LocalPool` or a `RayPool`."""
 
-    def __init__(self, trainer: MetaTrainer, pool, cache: antagonist_cache.AntagonistCache | None = None):
-        self.trainer = trainer
+    def __init__(self, curriculum: Curriculum, pool, cache=None):
+        self.curriculum = curriculum
         self.pool = pool
-        self._cache = cache
         self._queue: collections.deque[_Refresh] = collections.deque()
         self._seq = 0
         self.waits = 0  # lookups that had to wait for a score (timing, not results)
         self.wait_s = 0.0  # seconds those lookups spent waiting
+        self.reset(cache)
 
     def reset(self, cache) -> None:
         """Start from ``cache`` (a restored state); refreshes in flight are dropped."""
         self._cache = cache
         self._queue.clear()
+        self._seeds: dict[int, int] = {}  # id -> runs cached or queued
+        if cache is not None:
+            ids, count = np.asarray(cache.ids), np.asarray(cache.count)
+            self._seeds = {int(i): int(c) for i, c in zip(ids, count) if i >= 0}
 
     @property
     def in_flight(self) -> int:
         return sum(r.handle is not None for r in self._queue)
 
-    def refresh(self, key, buffer_ids, live_ids, new_levels, new_ids, fresh) -> None:
-        """The core's ``refresh_cache``, deferred: forget ids neither stored
-        (``buffer_ids``) nor live (``live_ids``), then fold in the antagonist returns of
-        the ``fresh`` (bool [n]) rows of ``new_levels``/``new_ids``. Returns at once; the
-        fresh levels' scoring starts now."""
-        keep = np.concatenate([np.asarray(buffer_ids), np.asarray(live_ids)]).astype(np.int32)
-        fresh = np.asarray(fresh)
+    def refresh(self, key, keep_ids, restarts, replayed) -> None:
+        """`Curriculum.score_handed_out`, deferred: forget ids not in ``keep_ids``, then
+        fold in the runs `Curriculum.seeds_to_train` asks for the handed-out levels of
+        ``restarts``. Returns at once; their training starts now."""
+        keep = np.asarray(keep_ids, np.int32)
+        kept = set(keep.tolist())
+        self._seeds = {i: c for i, c in self._seeds.items() if i in kept}
+        ids = np.asarray(restarts.level_ids)
+        seeds = self.curriculum.seeds_to_train(restarts, replayed, [self._seeds.get(int(i), 0) for i in ids])
         r = _Refresh(self._seq, keep, None)
         self._seq += 1
-        if self.trainer.needs_antagonist and fresh.any():
-            idx = np.nonzero(fresh)[0]
-            r.ids = np.asarray(new_ids)[idx].astype(np.int32)
-            r.key, r.levels = np.asarray(key), jax.device_get(_take(new_levels, idx))
-            r.handle = self.pool.submit(r.key, r.levels)
+        if seeds.any():
+            for i, n in zip(ids, seeds):
+                if n:
+                    self._seeds[int(i)] = self._seeds.get(int(i), 0) + int(n)
+            idx = np.nonzero(seeds)[0]
+            r.ids = np.repeat(ids[idx], seeds[idx]).astype(np.int32)
+            r.job = (np.asarray(key), jax.device_get(take(restarts.levels, idx)), seeds[idx])
+            r.handle = self.pool.submit(r.job)
         self._queue.append(r)
         self._apply_ready()
 
@@ -183,9 +192,14 @@ class ScoreBook:
         ids = np.asarray(ids)
         last = max((r.seq for r in self._queue if r.ids is not None and np.isin(r.ids, ids).any()), default=-1)
         self._apply_until(last)
-        return self.trainer.cache_lookup(self._cache, ids)
+        return self.curriculum.cache_lookup(self._cache, ids)
 
-    def cache(self) -> antagonist_cache.AntagonistCache:
+    def current(self):
+        """The cache with the refreshes applied so far (enough for the ids a `lookup`
+        just asked for: later refreshes never touch an id in flight)."""
+        return self._cache
+
+    def cache(self):
         """The cache with every refresh applied (waits for all scoring in flight)."""
         self._apply_until(self._seq)
         return self._cache
@@ -212,8 +226,8 @@ class ScoreBook:
         self._apply_ready()
 
     def _apply(self, r: _Refresh) -> None:
-        cache = self.trainer._prune(self._cache, jnp.asarray(r.keep))
+        cache = self.curriculum.prune(self._cache, r.keep)
         if r.handle is not None:
-            rets = self.pool.result(r.handle, r.key, r.levels)
-            cache = self.trainer.cache_update(cache, r.ids, rets)
+            rets = self.pool.result(r.handle, r.job)
+            cache = self.curriculum.cache_update(cache, r.ids, rets)
         self._cache = cache

@@ -11,11 +11,17 @@ Replay samples from P = (1 − ρ)·P_S + ρ·P_C over the filled slots, where
 
 Two defects of the reference implementation are ruled out by construction here:
   * only levels that arrived with a finite score are ever stored, so an unscored level
-    can never be replayed (new levels are handed out by `sample_levels` but enter the
+    can never be replayed (new levels are handed out by `hand_out` but enter the
     buffer only when `report` brings their score);
   * replay draws from the rank/staleness distribution above, never a deterministic top-k.
 
-Level identity is an integer id: `sample_levels` gives fresh levels fresh ids from
+And one of the rank prioritisation itself: at β = 0.1, P_S ∝ rank^(−10) puts about 90 % of
+the mass on the top level, so many concurrent lifetimes would train on one level. A replay
+therefore draws only from stored levels that no current lifetime holds (the buffer keeps
+every row's level id, ``live_ids``), and the levels replayed together are distinct; fresh
+levels fill any shortfall.
+
+Level identity is an integer id: `hand_out` gives fresh levels fresh ids from
 ``next_id``; a stored level keeps the id it arrived with (the antagonist cache is keyed
 by it). Two levels are the *same* when every leaf of the pytree is equal.
 """
@@ -42,7 +48,8 @@ class BufferState:
     filled: jax.Array  # bool [capacity]
     ids: jax.Array  # int32 [capacity]; level id, -1 where empty
     episode_count: jax.Array  # int32 []; c: lifetimes reported (each insert/update ticks it)
-    next_id: jax.Array  # int32 []; the id `sample_levels` gives the next fresh level
+    next_id: jax.Array  # int32 []; the id `hand_out` gives the next fresh level
+    live_ids: jax.Array  # int32 [L]; the level id each current lifetime (global row) holds, -1: none
 
     @property
     def capacity(self) -> int:
@@ -134,7 +141,9 @@ class LevelSampler:
 
     # -- construction ---------------------------------------------------------------
 
-    def init(self, template_level: Any) -> BufferState:
+    def init(self, template_level: Any, num_lifetimes: int = 0) -> BufferState:
+        """An empty buffer for levels shaped like ``template_level``, with an in-flight
+        record of ``num_lifetimes`` rows (none held yet)."""
         cap = self.capacity
         levels = jax.tree.map(
             lambda x: jnp.zeros((cap,) + jnp.shape(x), jnp.asarray(x).dtype), template_level
@@ -147,6 +156,7 @@ class LevelSampler:
             ids=jnp.full(cap, -1, jnp.int32),
             episode_count=jnp.zeros((), jnp.int32),
             next_id=jnp.zeros((), jnp.int32),
+            live_ids=jnp.full(num_lifetimes, -1, jnp.int32),
         )
 
     # -- writing ----------------------------------------------------------------------
@@ -279,10 +289,6 @@ class LevelSampler:
     def replay_ready(self, state: BufferState) -> jax.Array:
         return num_filled(state) >= self.min_fill_count
 
-    def replay_decision(self, key: jax.Array, state: BufferState, shape=()) -> jax.Array:
-        """Replay with probability ``replay_prob``, but never before ``min_fill``."""
-        return self.replay_ready(state) & (jax.random.uniform(key, shape) < self.replay_prob)
-
     def sample_replay(self, key: jax.Array, state: BufferState, shape=()) -> jax.Array:
         """Slot(s) drawn from `sample_probabilities`; -1 while the buffer is empty."""
         p = self.sample_probabilities(state)
@@ -295,29 +301,59 @@ class LevelSampler:
         idx = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), last)
         return jnp.where(num_filled(state) > 0, idx, -1).astype(jnp.int32)
 
-    def sample_levels(
-        self,
-        key: jax.Array,
-        state: BufferState,
-        generate: Callable[[jax.Array], Any],
-        n: int,
-        active: jax.Array | None = None,
-    ):
-        """Levels for ``n`` new lifetimes: each replays a stored level (see
-        `replay_decision`) or takes a fresh one from ``generate(key) -> level``.
+    def eligible(self, state: BufferState) -> jax.Array:
+        """bool [capacity]: stored levels that no current lifetime holds (their ids are
+        not in ``live_ids``): the levels a replay may draw."""
+        live = jnp.sort(state.live_ids)
+        if live.shape[0] == 0:
+            return state.filled
+        pos = jnp.clip(jnp.searchsorted(live, state.ids), 0, live.shape[0] - 1)
+        return state.filled & (live[pos] != state.ids)
 
-        Returns ``(state, levels [n, ...], replayed bool [n], slots int32 [n] (-1 when
-        fresh), ids int32 [n])``. Fresh levels get ids ``next_id, next_id + 1, ...`` and
-        are *not* stored: they enter the buffer when `report` brings their score.
-        Replayed slots count as just played (staleness 0), so concurrent lifetimes do not
-        all pile onto the same stale level. Rows where ``active`` (bool [n]) is False
-        are placeholders: no id, no side effect, ``replayed`` False, id -1.
+    def replay_distribution(self, state: BufferState) -> jax.Array:
+        """`sample_probabilities` restricted to the `eligible` levels and renormalised,
+        float32 [capacity]; all zeros when none is eligible."""
+        p = jnp.where(self.eligible(state), self.sample_probabilities(state), 0.0)
+        return p / jnp.maximum(jnp.sum(p), 1e-30)
+
+    def hand_out(self, key, state: BufferState, generate: Callable[[jax.Array], Any], rows, active):
+        """Levels for the lifetimes that start over at global rows ``rows`` (int [P], a
+        padded list; only entries where ``active`` (bool [P]) count).
+
+        Each such row replays w.p. ``replay_prob`` once ``min_fill`` levels are stored, or
+        takes a fresh level from ``generate(key) -> level``. The rows' old levels leave
+        the in-flight set first. A replay draws from `replay_distribution` — stored levels
+        that no current lifetime holds — and the levels replayed in one call are
+        distinct (successive sampling without replacement, by Gumbel-top-k); when fewer
+        are eligible than rows want them, the rest take fresh levels. The row-wise draws
+        (replay or not, the fresh level) are ``fold_in(key, row)``, so they do not depend
+        on how the list is padded.
+
+        Fresh levels get ids ``next_id, next_id + 1, ...`` and are *not* stored: they
+        enter the buffer when `report` brings their score. Replayed levels count as just
+        played (staleness 0). The handed-out ids become the rows' ``live_ids``.
+
+        Returns ``(state, levels [P, ...], replayed bool [P], ids int32 [P], info)``;
+        inactive entries have ``replayed`` False and id −1. ``info``: the replay
+        distribution's effective number of levels 1/Σp² and its number of candidates.
         """
-        active = jnp.ones(n, bool) if active is None else active
+        rows = jnp.asarray(rows, jnp.int32)
+        n = rows.shape[0]
+        live_rows = jnp.where(active, rows, state.live_ids.shape[0])
+        state = state.replace(live_ids=state.live_ids.at[live_rows].set(-1, mode="drop"))
         k_decide, k_slot, k_new = jax.random.split(key, 3)
-        replayed = active & self.replay_decision(k_decide, state, (n,))
-        slots = jnp.maximum(self.sample_replay(k_slot, state, (n,)), 0)
-        fresh = jax.vmap(generate)(jax.random.split(k_new, n))
+        u = jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k_decide, r)))(rows)
+        want = active & self.replay_ready(state) & (u < self.replay_prob)
+        p = self.replay_distribution(state)
+        # Gumbel-top-k: the first k slots of an ordering by log p + Gumbel noise are k
+        # successive draws without replacement from p.
+        noisy = jnp.where(p > 0, jnp.log(p) + jax.random.gumbel(k_slot, p.shape), -jnp.inf)
+        k = min(n, self.capacity)
+        top, order = jax.lax.top_k(noisy, k)
+        rank = jnp.clip(jnp.cumsum(want.astype(jnp.int32)) - 1, 0, k - 1)
+        replayed = want & (jnp.cumsum(want.astype(jnp.int32)) <= k) & jnp.isfinite(top[rank])
+        slots = order[rank]
+        fresh = jax.vmap(lambda r: generate(jax.random.fold_in(k_new, r)))(rows)
         stored = get_level(state, slots)
 
         def _pick(a, b):
@@ -326,9 +362,12 @@ class LevelSampler:
         levels = jax.tree.map(_pick, stored, fresh)
         is_new = active & ~replayed
         new_ids = state.next_id + jnp.cumsum(is_new.astype(jnp.int32)) - 1
-        ids = jnp.where(replayed, state.ids[slots], jnp.where(is_new, new_ids, -1))
+        ids = jnp.where(replayed, state.ids[slots], jnp.where(is_new, new_ids, -1)).astype(jnp.int32)
+        info = {"replay_effective_levels": 1.0 / jnp.maximum(jnp.sum(p * p), 1e-30) * (jnp.sum(p) > 0),
+                "replay_candidates": jnp.sum((p > 0).astype(jnp.int32))}
         state = state.replace(
             last_played=_set_where(state.last_played, slots, state.episode_count, replayed),
             next_id=state.next_id + jnp.sum(is_new.astype(jnp.int32)),
+            live_ids=state.live_ids.at[live_rows].set(ids, mode="drop"),
         )
-        return state, levels, replayed, jnp.where(replayed, slots, -1).astype(jnp.int32), ids.astype(jnp.int32)
+        return state, levels, replayed, ids, info

@@ -211,7 +211,16 @@ def lifetime_meta_loss(eta, agent_state: AgentState, level, key, env, agent, rul
 
 
 def batched_meta_gradient(eta, agent_states: AgentState, levels, keys, env, agent, rule, cfg: MetaConfig):
-    """``(mean_grad, new_agent_states, metrics)`` over L lifetimes (leading axis L).
+    """``(mean_grad, new_agent_states, metrics)`` over L lifetimes (leading axis L): the
+    `summed_meta_gradient` divided by L."""
+    grad, new_states, metrics = summed_meta_gradient(eta, agent_states, levels, keys, env, agent, rule, cfg)
+    num = keys.shape[0]
+    return jax.tree.map(lambda g: g / num, grad), new_states, metrics
+
+
+def summed_meta_gradient(eta, agent_states: AgentState, levels, keys, env, agent, rule, cfg: MetaConfig):
+    """``(grad_sum, new_agent_states, metrics)`` over L lifetimes (leading axis L): the sum
+    of the per-lifetime meta-gradients, so batches of any sizes add up exactly.
 
     Lifetimes are processed ``cfg.lifetime_minibatch`` at a time (a scan accumulating
     the summed gradient), so peak memory is that of one chunk. Metrics are per lifetime,
@@ -245,5 +254,4 @@ def batched_meta_gradient(eta, agent_states: AgentState, levels, keys, env, agen
         zeros = jax.tree.map(jnp.zeros_like, eta)
         grad, (new_states, metrics) = jax.lax.scan(_accumulate, zeros, jax.tree.map(split, batch))
         new_states, metrics = jax.tree.map(merge, (new_states, metrics))
-    mean_grad = jax.tree.map(lambda g: g / num, grad)
-    return mean_grad, new_states, metrics
+    return grad, new_states, metrics

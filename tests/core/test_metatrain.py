@@ -93,48 +93,50 @@ def test_antagonist_is_cached_for_every_level_in_flight(run):
 
 def test_regret_is_antagonist_minus_agent(run):
     _, logs = run
+    assert any(m.get("lifetime/reported") for m in logs)
     for m in logs:
-        if m["lifetime/ended"]:
+        if m.get("lifetime/reported"):
             assert m["lifetime/score"] == pytest.approx(m["lifetime/a2c_return"] - m["lifetime/return"], abs=1e-5)
 
 
 def test_non_finite_meta_gradient_is_skipped_not_applied(trainer, run):
     states, _ = run
     state = states[1]
-    levels = state.lifetimes.levels
-    bad = levels.replace(obj_reward=levels.obj_reward.at[0].set(jnp.nan))
-    poisoned = state.replace(lifetimes=state.lifetimes.replace(levels=bad))
-    eta, opt_state, _, _, _, grad_norm, finite = trainer._meta_step(
-        poisoned.eta, poisoned.opt_state, poisoned.lifetimes, jax.random.PRNGKey(0)
-    )
+    agents = state.lifetimes.agents
+    # One lifetime's θ blown up to NaN, as a numerical blow-up would leave it.
+    bad = agents.replace(params=jax.tree.map(lambda p: p.at[0].set(jnp.nan), agents.params))
+    grad, count, *_ = trainer.learner.step(state.eta, state.lifetimes.replace(agents=bad), jax.random.PRNGKey(0))
+    eta, opt_state, grad_norm, finite = trainer.apply_gradient(state.eta, state.opt_state, grad, count)
     assert not bool(finite) and not np.isfinite(float(grad_norm))
     assert _leaves_equal(eta, state.eta) and _leaves_equal(opt_state, state.opt_state)
 
 
-def test_restart_touches_only_the_listed_rows(trainer):
-    """`lifetimes.restart` on a padded row list: listed rows get fresh agents drawn from
-    their own entry of split(key, L), new levels and ids, age 0; every other row, and
-    the padding, changes nothing."""
+def test_restart_touches_only_the_listed_rows_of_its_slice(trainer):
+    """`lifetimes.restart` on a padded list of global rows, applied to the slice of rows
+    2..3: its listed rows get fresh agents drawn from fold_in(key, global row), new
+    levels and ids, age 0; every other row, entries of rows outside the slice, and the
+    padding change nothing."""
     from groove_core import lifetimes as lt
     from groove_core.lpg.meta import init_agent_state
 
-    life = trainer.init().lifetimes
-    other = trainer.init().lifetimes.replace(level_ids=jnp.arange(100, 104, dtype=jnp.int32))
+    whole = trainer.init().lifetimes
+    life = jax.tree.map(lambda x: x[2:4], whole)
+    other = trainer.init().lifetimes
     key = jax.random.PRNGKey(7)
-    rows, valid = jnp.array([2, 0, 2, 2]), jnp.array([True, True, False, False])
-    new_levels = jax.tree.map(lambda x: x[jnp.array([1, 3, 0, 0])], other.levels)
-    new_ids = jnp.array([101, 103, 100, 100], jnp.int32)
-    out = trainer._restart(key, life, rows, valid, new_levels, new_ids)
-    for r in (1, 3):
-        assert _leaves_equal(jax.tree.map(lambda x: x[r], out), jax.tree.map(lambda x: x[r], life))
-    keys = jax.random.split(key, 4)
-    for j, r in enumerate((2, 0)):
-        row = jax.tree.map(lambda x: x[r], out)
-        level = jax.tree.map(lambda x: x[j], new_levels)
-        fresh = init_agent_state(keys[r], trainer.env, trainer.agent, trainer.rule, level, TINY.meta)
-        assert _leaves_equal(row.agents, fresh) and _leaves_equal(row.levels, level)
-        assert int(row.level_ids) == int(new_ids[j]) and int(row.age) == 0
-        assert int(row.length) == int(lt.lifetime_lengths(level.lifetime, TINY.meta.num_inner_updates))
+    restarts = lt.Restarts(
+        rows=jnp.array([3, 0, 2, 3], jnp.int32), valid=jnp.array([True, True, False, False]),
+        levels=jax.tree.map(lambda x: x[jnp.array([1, 3, 0, 0])], other.levels),
+        level_ids=jnp.array([101, 103, 100, 100], jnp.int32), key=key,
+    )
+    out = trainer.learner.restart(life, restarts, offset=2)
+    assert _leaves_equal(jax.tree.map(lambda x: x[0], out), jax.tree.map(lambda x: x[0], life))  # row 2: padding only
+    row = jax.tree.map(lambda x: x[1], out)  # global row 3, entry 0
+    level = jax.tree.map(lambda x: x[0], restarts.levels)
+    fresh = init_agent_state(jax.random.fold_in(key, 3), trainer.env, trainer.agent, trainer.rule, level, TINY.meta)
+    assert _leaves_equal(row.agents, fresh) and _leaves_equal(row.levels, level)
+    assert int(row.level_ids) == 101 and int(row.age) == 0 and bool(row.full)
+    assert int(row.length) == int(lt.lifetime_lengths(level.lifetime, TINY.meta.num_inner_updates))
+    assert not _leaves_equal(row.agents, jax.tree.map(lambda x: x[3], whole.agents))
 
 
 def test_a_step_draws_levels_only_for_the_lifetimes_that_end(run):
@@ -145,3 +147,29 @@ def test_a_step_draws_levels_only_for_the_lifetimes_that_end(run):
         changed = int(np.sum(np.asarray(after.lifetimes.level_ids) != np.asarray(before.lifetimes.level_ids)))
         assert changed <= handed + round(m.get("buffer/replay_fraction", 0.0) * m["lifetime/ended"]) <= m["lifetime/ended"]
         assert handed == round((1 - m.get("buffer/replay_fraction", 0.0)) * m["lifetime/ended"])
+
+
+def test_buffer_records_the_level_every_lifetime_holds(run):
+    for state in run[0]:
+        assert np.array_equal(np.asarray(state.buffer.live_ids), np.asarray(state.lifetimes.level_ids))
+
+
+def test_any_split_of_rows_draws_what_the_whole_batch_draws(trainer, run):
+    """The learner phase on rows 0..1 and 2..3 (per-row keys by global row) gives the
+    rows, the ended record and, summed, the gradient of the phase on all four."""
+    from groove_core.phases import merge_ended, sum_gradients
+
+    state = run[0][1]
+    key = jax.random.PRNGKey(3)
+    whole = trainer.learner.step(state.eta, state.lifetimes, key)
+    halves = [trainer.learner.step(state.eta, jax.tree.map(lambda x, s=s: x[s:s + 2], state.lifetimes), key, offset=s)
+              for s in (0, 2)]
+    for a, b in zip(jax.tree.leaves(whole[0]), jax.tree.leaves(sum_gradients([h[0] for h in halves]))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(whole[4]), jax.tree.leaves(jax.tree.map(lambda *x: np.concatenate(x), *[h[4] for h in halves]))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    ended_whole, ended_split = merge_ended([whole[3]]), merge_ended([h[3] for h in halves])
+    assert (ended_whole is None) == (ended_split is None)
+    if ended_whole is not None:
+        assert np.array_equal(ended_whole.rows[ended_whole.valid], ended_split.rows[ended_split.valid])
+        np.testing.assert_allclose(ended_whole.final_return, ended_split.final_return, rtol=1e-5)

@@ -45,11 +45,17 @@ class Jitted:
         self.report = jax.jit(sampler.report)
         self.insert_batch = jax.jit(sampler.insert_batch)
         self.probs = jax.jit(sampler.sample_probabilities)
-        self.decide = jax.jit(lambda k, s: sampler.replay_decision(k, s, (64,)))
-        self.sample_levels = jax.jit(lambda k, s, a: sampler.sample_levels(k, s, tiny_generate, n, a))
+        self.n = n
+        self.hand_out_rows = jax.jit(lambda k, s, rows, a: sampler.hand_out(k, s, tiny_generate, rows, a))
+
+    def hand_out(self, key, state, active=None, rows=None):
+        """Levels for rows ``rows`` (default 0..n−1) of a run of n lifetimes."""
+        rows = jnp.arange(self.n, dtype=jnp.int32) if rows is None else jnp.asarray(rows, jnp.int32)
+        active = jnp.ones(rows.shape[0], bool) if active is None else jnp.asarray(active)
+        return self.hand_out_rows(key, state, rows, active)
 
     def init(self):
-        return self.s.init(TEMPLATE)
+        return self.s.init(TEMPLATE, self.n)
 
 
 @pytest.fixture(scope="module")
@@ -77,13 +83,14 @@ def contents(state):
 
 def make_state(scores, filled, last_played, episode_count, cap=CAP):
     """A buffer with given arrays (levels k = slot), for the probability laws."""
-    base = plr.LevelSampler(capacity=cap).init(TEMPLATE)
+    base = plr.LevelSampler(capacity=cap).init(TEMPLATE, 16)
     return base.replace(
         scores=jnp.asarray(scores, jnp.float32),
         filled=jnp.asarray(filled, bool),
         last_played=jnp.asarray(last_played, jnp.int32),
         episode_count=jnp.int32(episode_count),
         ids=jnp.where(jnp.asarray(filled, bool), jnp.arange(cap), -1).astype(jnp.int32),
+        next_id=jnp.int32(cap),
     )
 
 
@@ -318,23 +325,23 @@ def test_staleness_term_and_its_growth(main):
 def test_replay_never_before_min_fill(main, n, seed):
     state = make_state([1.0] * CAP, np.arange(CAP) < n, [0] * CAP, 0)
     key = jax.random.PRNGKey(seed)
-    decisions = np.asarray(main.decide(key, state))
-    if n < main.s.min_fill_count:
-        assert not decisions.any()
-    else:
-        assert decisions.any() and not decisions.all()  # P(all or none of 64 | 0.5) ≈ 1e-19
-    state, levels, replayed, slots, ids = main.sample_levels(key, state, jnp.ones(16, bool))
-    replayed, slots = np.asarray(replayed), np.asarray(slots)
+    state2, levels, replayed, ids, _ = main.hand_out(key, state)
+    replayed, ids = np.asarray(replayed), np.asarray(ids)
     if n < main.s.min_fill_count:
         assert not replayed.any()
-    assert np.all(slots[~replayed] == -1) and np.all((slots[replayed] >= 0) & (slots[replayed] < n))
+    else:
+        # 16 rows want a replay w.p. 0.5 each, and min(n, wanted) of them get one.
+        assert replayed.any() and not replayed.all()
+        assert replayed.sum() <= n
+    assert np.all((ids[replayed] >= 0) & (ids[replayed] < n)) and np.all(ids[~replayed] >= CAP)
 
 
 def test_replay_prob_extremes_and_min_fill_forms():
     full = make_state([1.0] * CAP, [True] * CAP, [0] * CAP, 0)
-    for prob, expect in ((1.0, True), (0.0, False)):
-        s = plr.LevelSampler(capacity=CAP, replay_prob=prob)
-        assert np.all(np.asarray(s.replay_decision(jax.random.PRNGKey(0), full, (200,))) == expect)
+    for prob, expect in ((1.0, CAP), (0.0, 0)):
+        j = Jitted(plr.LevelSampler(capacity=CAP, replay_prob=prob))
+        replayed = np.asarray(j.hand_out(jax.random.PRNGKey(0), full)[2])
+        assert replayed.sum() == expect  # 16 rows, 8 eligible levels: 8 replay, 8 fresh
     assert plr.LevelSampler(capacity=10, min_fill=0.25).min_fill_count == 3
     assert plr.LevelSampler(capacity=10, min_fill=4).min_fill_count == 4
     assert plr.LevelSampler(capacity=10, min_fill=0.0).min_fill_count == 1
@@ -381,51 +388,115 @@ def test_sampled_frequencies_match_sample_probabilities(main, filled):
     assert chi2(np.ones(full.sum())) < 1e-12
 
 
-def test_sample_levels_hands_out_fresh_ids_and_stores_nothing_unscored(main):
+def test_hand_out_gives_fresh_ids_and_stores_nothing_unscored(main):
     state = main.init()
     key = jax.random.PRNGKey(3)
     active = jnp.arange(16) < 10
-    state, levels, replayed, slots, ids = main.sample_levels(key, state, active)
+    state, levels, replayed, ids, _ = main.hand_out(key, state, active)
     assert not np.asarray(replayed).any() and int(plr.num_filled(state)) == 0  # unscored: not stored
     np.testing.assert_array_equal(ids, list(range(10)) + [-1] * 6)
     assert int(state.next_id) == 10
+    np.testing.assert_array_equal(state.live_ids, list(range(10)) + [-1] * 6)
     # Their scores arrive: now they are stored and replay can start.
     state, stored = jax.jit(main.s.report_batch)(state, levels, jnp.arange(16.0), ids, active)
     np.testing.assert_array_equal(np.asarray(stored), list(range(CAP)) + [0, 1] + [-1] * 6)
     assert sorted(np.asarray(state.scores)) == list(range(2, 10))  # 8 and 9 evicted 0 and 1
     fracs = []
     for i in range(40):
-        state, levels, replayed, slots, ids = main.sample_levels(jax.random.PRNGKey(i), state, jnp.ones(16, bool))
-        replayed, slots, ids = map(np.asarray, (replayed, slots, ids))
+        # The 16 rows start over: their old levels leave the in-flight set, so every
+        # stored level is eligible again.
+        state, levels, replayed, ids, info = main.hand_out(jax.random.PRNGKey(i), state)
+        replayed, ids = map(np.asarray, (replayed, ids))
         fracs.append(replayed.mean())
-        np.testing.assert_array_equal(ids[replayed], np.asarray(state.ids)[slots[replayed]])
-        assert np.all(plr.staleness(state)[slots[replayed]] == 0)
-        # A replayed level is exactly the stored one.
-        stored = np.asarray(state.levels["cells"])[slots[replayed]]
-        np.testing.assert_array_equal(np.asarray(levels["cells"])[replayed], stored)
+        slots = [int(np.flatnonzero(np.asarray(state.ids) == i)[0]) for i in ids[replayed]]
+        assert np.all(plr.staleness(state)[np.asarray(slots, int)] == 0)
+        # A replayed level is exactly the stored one; replays of one call are distinct.
+        np.testing.assert_array_equal(np.asarray(levels["cells"])[replayed], np.asarray(state.levels["cells"])[slots])
+        assert len(set(ids[replayed])) == replayed.sum()
         fresh = ids[~replayed]
         assert len(set(fresh)) == len(fresh) and np.all(fresh >= 10)
-    # 640 Bernoulli(0.5) draws: mean within 0.1 is > 5 standard deviations.
-    assert abs(np.mean(fracs) - 0.5) < 0.1
+        np.testing.assert_array_equal(state.live_ids, ids)
+        assert int(info["replay_candidates"]) == CAP
+    # 640 Bernoulli(0.5) draws, at most 8 granted per call: the mean is within a few
+    # standard deviations of E[min(Bin(16, .5), 8)] / 16 ≈ 0.45.
+    assert abs(np.mean(fracs) - 0.45) < 0.06
+
+
+def _live_rows(state):
+    live = np.asarray(state.live_ids)
+    return live[live >= 0]
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.lists(st.booleans(), min_size=16, max_size=16), st.integers(0, 2**31 - 1)),
+                min_size=1, max_size=12))
+def test_no_two_lifetimes_in_flight_ever_share_a_level(main, steps):
+    """Over random sequences of steps (some rows end, are reported, start over), the
+    in-flight record never holds one id twice, and no replay hands out a level in flight."""
+    state = main.init()
+    state, levels, _, ids, _ = main.hand_out(jax.random.PRNGKey(0), state)
+    held = (levels, ids)
+    report = jax.jit(main.s.report_batch)
+    for ending, seed in steps:
+        ending = np.asarray(ending)
+        key = jax.random.PRNGKey(seed)
+        scores = jax.random.uniform(key, (16,))
+        state, _ = report(state, held[0], scores, held[1], jnp.asarray(ending))
+        before = set(np.asarray(state.live_ids)[~ending].tolist())
+        state, new_levels, replayed, new_ids, _ = main.hand_out(key, state, jnp.asarray(ending))
+        live = _live_rows(state)
+        assert len(set(live.tolist())) == live.size
+        assert not set(np.asarray(new_ids)[np.asarray(replayed)].tolist()) & before
+        pick = lambda a, b: jnp.where(jnp.asarray(ending).reshape((16,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        held = (jax.tree.map(pick, new_levels, held[0]), jnp.where(jnp.asarray(ending), new_ids, held[1]))
+        np.testing.assert_array_equal(state.live_ids, held[1])
+
+
+def test_replays_are_distinct_and_fresh_levels_fill_the_shortfall():
+    """Rank β = 0.1 puts nearly all replay mass on the top level, so the old sampler sent
+    concurrent rows to one level. Now a replay never takes a level in flight, the
+    replays of one call are distinct, and fresh levels fill the shortfall."""
+    j = Jitted(plr.LevelSampler(capacity=CAP, replay_prob=1.0, temperature=0.1, staleness_coef=0.0), n=4)
+    state = make_state([5.0, 4.0, 3.0, 2.0, 0.0, 0.0, 0.0, 0.0], [True] * 4 + [False] * 4, [0] * CAP, 0)
+    # Rows 0..3 hold levels 0, 1, 2 and a fresh level 9; rows 2 and 3 start over.
+    state = state.replace(live_ids=jnp.array([0, 1, 2, 9], jnp.int32))
+    rows = jnp.arange(4, dtype=jnp.int32)
+    for seed in range(20):
+        out, _, replayed, ids, info = j.hand_out_rows(jax.random.PRNGKey(seed), state, rows, jnp.array([False, False, True, True]))
+        replayed, ids = np.asarray(replayed), np.asarray(ids)
+        # Levels 0 and 1 stay in flight: only 2 and 3 may be replayed, each once.
+        assert int(info["replay_candidates"]) == 2 and replayed.sum() == 2
+        assert sorted(ids[2:].tolist()) == [2, 3] and not replayed[:2].any()
+        np.testing.assert_array_equal(out.live_ids, [0, 1, *ids[2:]])
+    # P over the candidates (ranks 3 and 4 of the buffer): ∝ (3^-10, 4^-10), 1/Σp² ≈ 1.11.
+    p = np.array([3.0**-10, 4.0**-10]) / (3.0**-10 + 4.0**-10)
+    assert float(info["replay_effective_levels"]) == pytest.approx(1 / np.sum(p**2), rel=1e-4)
+    # Three rows start over but only two levels are eligible: one fresh level fills in.
+    out, _, replayed, ids, _ = j.hand_out_rows(jax.random.PRNGKey(0), state, rows, jnp.array([False, True, True, True]))
+    replayed, ids = np.asarray(replayed), np.asarray(ids)
+    assert replayed.sum() == 3 and set(ids[replayed].tolist()) == {1, 2, 3}  # row 1's level left flight too
+    # Only level 2 stored and out of flight, two rows want a replay: one gets it, the
+    # other a fresh level (id next_id = 8).
+    state = state.replace(filled=jnp.arange(CAP) < 3, ids=jnp.where(jnp.arange(CAP) < 3, jnp.arange(CAP), -1))
+    out, _, replayed, ids, info = j.hand_out_rows(jax.random.PRNGKey(0), state, rows, jnp.array([False, False, True, True]))
+    replayed, ids = np.asarray(replayed), np.asarray(ids)
+    assert int(info["replay_candidates"]) == 1 and replayed.tolist() == [False, False, True, False]
+    assert ids[2:].tolist() == [2, 8] and int(out.next_id) == 9
 
 
 def test_scores_of_replayed_levels_update(main):
     state = main.init()
     for k in range(CAP):
         state, _ = main.insert(state, tiny_level(k), float(k), 100 + k)
-    state, levels, replayed, slots, ids = main.sample_levels(jax.random.PRNGKey(0), state, jnp.ones(16, bool))
-    replayed, slots = np.asarray(replayed), np.asarray(slots)
+    state, levels, replayed, ids, _ = main.hand_out(jax.random.PRNGKey(0), state)
+    replayed, ids = np.asarray(replayed), np.asarray(ids)
     assert replayed.any()
+    slots = np.array([int(np.flatnonzero(np.asarray(state.ids) == i)[0]) if r else -1 for i, r in zip(ids, replayed)])
     new_scores = jnp.arange(16.0) + 50.0
     state2, out = jax.jit(main.s.report_batch)(state, levels, new_scores, ids, jnp.asarray(replayed))
     for row in np.flatnonzero(replayed):
         assert int(out[row]) == slots[row]
-    # Where a slot was replayed twice, the later report wins.
-    for slot in set(slots[replayed]):
-        last_row = np.flatnonzero(replayed & (slots == slot))[-1]
-        assert float(state2.scores[slot]) == float(new_scores[last_row])
-        # Each report ticks the episode count; the slot was fresh at its last one.
-        assert int(plr.staleness(state2)[slot]) == np.sum(replayed) - np.sum(replayed[: last_row + 1])
+        assert float(state2.scores[slots[row]]) == float(new_scores[row])
     untouched = np.setdiff1d(np.arange(CAP), slots[replayed])
     np.testing.assert_array_equal(state2.scores[untouched], state.scores[untouched])
 
@@ -462,9 +533,11 @@ def test_gridworld_levels_round_trip_and_deduplicate():
     # A level differing in a single field is a different level.
     changed = jax.tree.map(lambda x: x[0], gen).replace(lifetime=gen.lifetime[0] + 1)
     assert not np.asarray(plr.level_matches(state.levels, changed)).any()
-    sample = jax.jit(lambda k, s: sampler.sample_levels(k, s, sample_level, 5))
-    state, levels, replayed, _, ids = sample(jax.random.PRNGKey(1), state)
-    assert np.asarray(replayed).all() and set(np.asarray(ids)) <= {0, 1, 2}
+    state = state.replace(live_ids=jnp.full(5, -1, jnp.int32))
+    sample = jax.jit(lambda k, s: sampler.hand_out(k, s, sample_level, jnp.arange(5), jnp.ones(5, bool)))
+    state, levels, replayed, ids, _ = sample(jax.random.PRNGKey(1), state)
+    # Five rows want a replay, three levels are stored: three distinct replays, two fresh.
+    assert np.asarray(replayed).sum() == 3 and set(np.asarray(ids)[np.asarray(replayed)]) == {0, 1, 2}
 
 
 def test_ties_keep_incumbents_and_evict_the_stalest(small):

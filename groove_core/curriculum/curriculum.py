@@ -1,0 +1,156 @@
+"""The curriculum phase of a meta-step: score the ended lifetimes, report them, hand out
+their replacements; and the antagonist returns that algorithmic regret is taken against.
+
+`Curriculum.phase` is one jitted function of (buffer, antagonist cache, `Ended`, key) →
+(buffer, `Restarts`, outcome). The buffer keeps which level every current lifetime holds
+(``live_ids``), so the phase needs nothing but its arguments, and the engine that calls
+it (the core's loop, or the Ray buffer actor) holds no copy of levels or lifetimes.
+
+Antagonists (`score_handed_out`) are trained from the moment a level is handed out: a
+fresh level gets ``seeds`` runs, and each replay of a stored level adds one more, up to
+``max_seeds``, to the cache's running mean, so that a lucky first draw of a bimodal A2C
+is not frozen into the score PLR ranks by. V_φ(antagonist) does not depend on η, so
+none of this waits on the learners.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from groove_core import lifetimes as lt
+from groove_core.curriculum import antagonist_cache, scores
+from groove_core.curriculum.plr import BufferState, LevelSampler
+from groove_core.phases import Ended, bucket, take
+
+
+def _pad_ids(ids) -> tuple[np.ndarray, np.ndarray]:
+    """Level ids [n] padded to a bucket size with id −1, which the antagonist cache skips
+    on update and misses on lookup, and the valid mask."""
+    ids = np.asarray(ids, np.int32).reshape(-1)
+    valid = np.arange(bucket(ids.size)) < ids.size
+    out = np.full(valid.shape[0], -1, np.int32)
+    out[valid] = ids
+    return out, valid
+
+
+class Curriculum:
+    """The PLR buffer's side of a run: hand-out, scoring, reporting, antagonists.
+
+    ``antagonist``: an `evaluation.train.Trainer` of the hand-designed algorithm for the
+    longest lifetime (it stops at each level's own); ``generate(key) -> level``.
+    """
+
+    def __init__(self, sampler: LevelSampler, score_fn: scores.ScoreFunction, generate, antagonist,
+                 seeds: int, max_seeds: int, needs_antagonist: bool, num_lifetimes: int):
+        self.sampler, self.score_fn, self.generate = sampler, score_fn, generate
+        self.antagonist = antagonist
+        self.seeds, self.max_seeds = seeds, max_seeds
+        self.needs_antagonist = needs_antagonist
+        self.num_lifetimes = num_lifetimes
+        # Live entries (stored + in flight) never exceed capacity + L, so nothing live is evicted.
+        self.cache_capacity = sampler.capacity + 2 * num_lifetimes
+        self._phase = jax.jit(self._phase_impl)
+        self._hand_out = jax.jit(self.sampler.hand_out, static_argnums=2)
+        self._train = jax.jit(jax.vmap(lambda key, level: antagonist.train(key, level).final_return))
+        self._update = jax.jit(antagonist_cache.update)
+        self._lookup = jax.jit(antagonist_cache.lookup)
+        self._prune = jax.jit(antagonist_cache.prune)
+
+    # -- state ----------------------------------------------------------------------------
+
+    def init(self, key, template_level):
+        """An empty buffer and cache, and the first levels of all L rows (all fresh):
+        ``(buffer, cache, levels [L], ids [L])``. Traceable."""
+        buffer = self.sampler.init(template_level, self.num_lifetimes)
+        rows = jnp.arange(self.num_lifetimes, dtype=jnp.int32)
+        buffer, levels, _, ids, _ = self.sampler.hand_out(key, buffer, self.generate, rows, jnp.ones_like(rows, bool))
+        return buffer, antagonist_cache.init(self.cache_capacity), levels, ids
+
+    # -- the phase --------------------------------------------------------------------------
+
+    def _phase_impl(self, buffer: BufferState, cache, ended: Ended, key):
+        k_sample, k_restart = jax.random.split(key)
+        antagonist, count = antagonist_cache.lookup(cache, ended.level_ids)
+        outcome = scores.LifetimeOutcome(
+            agent_return=ended.final_return, antagonist_return=jnp.where(count > 0, antagonist, jnp.nan),
+            optimal_return=ended.optimal_return, positive_value_loss=ended.pvl, l1_value_loss=ended.l1_value_loss,
+        )
+        level_scores = self.score_fn.fn(outcome).astype(jnp.float32)
+        buffer, _ = self.sampler.report_batch(buffer, ended.levels, level_scores, ended.level_ids, ended.report)
+        buffer, levels, replayed, ids, info = self.sampler.hand_out(k_sample, buffer, self.generate, ended.rows, ended.valid)
+        restarts = lt.Restarts(rows=ended.rows, valid=ended.valid, levels=levels, level_ids=ids, key=k_restart)
+        return buffer, restarts, {"score": level_scores, "antagonist": antagonist, "count": count,
+                                  "replayed": replayed, **info}
+
+    def phase(self, buffer: BufferState, cache, ended: Ended, key):
+        """Score the reported rows of ``ended`` against the cached antagonist returns,
+        report them, and hand out a level to every valid row. Returns ``(buffer,
+        restarts, outcome)``: outcome holds per entry [P] ``score``, ``antagonist``,
+        ``count`` (seeds cached), ``replayed``, and the replay distribution's
+        ``replay_effective_levels`` and ``replay_candidates`` (numpy)."""
+        buffer, restarts, outcome = self._phase(buffer, cache, ended, key)
+        outcome = jax.device_get(outcome)
+        if self.needs_antagonist and (np.asarray(ended.report) & (outcome["count"] == 0)).any():
+            raise RuntimeError("antagonist return missing for an ended lifetime's level")
+        return buffer, restarts, outcome
+
+    # -- antagonists ----------------------------------------------------------------------
+
+    def seeds_to_train(self, restarts: lt.Restarts, replayed, cached_count) -> np.ndarray:
+        """Antagonist runs each hand-out entry starts: ``seeds`` for a fresh level, one
+        for a replayed level below ``max_seeds`` (``cached_count`` [P] seeds cached or in
+        training), none for padding or when no score needs an antagonist."""
+        if not self.needs_antagonist:
+            return np.zeros(np.asarray(restarts.valid).shape, np.int64)
+        valid, replayed = np.asarray(restarts.valid), np.asarray(replayed)
+        more = np.where(np.asarray(cached_count) < self.max_seeds, 1, 0)
+        return np.where(valid, np.where(replayed, more, self.seeds), 0)
+
+    def antagonist_returns(self, key, levels, seeds) -> np.ndarray:
+        """Returns of ``seeds[i]`` antagonist runs on level i ([n, ...], int [n]) → float32
+        [Σ seeds], level by level, trained in one padded batch; run j takes
+        ``split(key, bucket)[j]``."""
+        idx = np.repeat(np.arange(np.asarray(seeds).shape[0]), seeds)
+        if not idx.size:
+            return np.zeros(0, np.float32)
+        size = bucket(idx.size)
+        padded = np.concatenate([idx, np.zeros(size - idx.size, idx.dtype)])
+        rets = self._train(jax.random.split(key, size), take(levels, padded))
+        return np.asarray(rets, np.float32)[: idx.size]
+
+    def keep_ids(self, buffer: BufferState) -> np.ndarray:
+        """Ids whose antagonist returns matter: stored levels and levels in flight."""
+        return np.concatenate([np.asarray(buffer.ids), np.asarray(buffer.live_ids)]).astype(np.int32)
+
+    def prune(self, cache, keep_ids):
+        return self._prune(cache, jnp.asarray(keep_ids, jnp.int32))
+
+    def cache_update(self, cache, ids, returns):
+        """`antagonist_cache.update`, ``ids``/``returns`` [n] padded to a bucket by id −1
+        (which the update skips), so it compiles once per bucket, not per n."""
+        padded, valid = _pad_ids(ids)
+        if not valid.any():
+            return cache
+        rets = np.zeros(valid.shape[0], np.float32)
+        rets[valid] = np.asarray(returns, np.float32).reshape(-1)
+        return self._update(cache, padded, rets)
+
+    def cache_lookup(self, cache, ids) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean [n], count [n])`` of ``ids`` [n], numpy."""
+        padded, valid = _pad_ids(ids)
+        mean, count = self._lookup(cache, padded)
+        return np.asarray(mean)[valid], np.asarray(count)[valid]
+
+    def score_handed_out(self, key, cache, buffer: BufferState, restarts: lt.Restarts, replayed):
+        """Forget the antagonists of levels neither stored nor in flight (so the cache's
+        LRU eviction never reaches a live entry), then train and fold in the runs
+        `seeds_to_train` asks for. The synchronous form of what the Ray scorers do."""
+        cache = self.prune(cache, self.keep_ids(buffer))
+        ids = np.asarray(restarts.level_ids)
+        seeds = self.seeds_to_train(restarts, replayed, self.cache_lookup(cache, ids)[1])
+        if not seeds.any():
+            return cache
+        rets = self.antagonist_returns(key, restarts.levels, seeds)
+        return self.cache_update(cache, np.repeat(ids, seeds), rets)

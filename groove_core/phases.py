@@ -1,0 +1,158 @@
+"""The learner phase of a meta-step, and the `Ended` record it hands to the curriculum.
+
+A meta-step is two pure phases that both engines compose (`MetaTrainer.step` on one
+device, the Ray engine across actors):
+
+  learner phase     (η, a batch of lifetimes at global rows offset…offset+B−1, step key)
+                    → (meta-gradient *sum*, count, per-row metrics, `Ended`, lifetimes)
+  curriculum phase  (buffer, antagonist cache, `Ended`, key) → (buffer, `Restarts`, …)
+                    (`groove_core.curriculum.curriculum.Curriculum.phase`)
+
+Each is a jitted function (or two, with the host picking the ended rows between them) of
+explicit arguments, and every per-row draw is ``fold_in(key, global row)``: however the
+rows are split over learners, they draw the same numbers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from groove_core import lifetimes as lt
+from groove_core.envs.optimal import optimal_return
+from groove_core.evaluation.returns import agent_policy, evaluate_returns, random_policy_return
+
+
+def bucket(n: int, least: int = 4) -> int:
+    """Pad batch sizes to powers of two (≥ ``least``) so ragged batches compile a few
+    times only."""
+    return max(least, 1 << (max(n, 1) - 1).bit_length())
+
+
+def pad_rows(idx: np.ndarray, least: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``idx`` [n ≥ 1] padded to a bucket size (repeating the first) and the valid mask."""
+    size = bucket(idx.shape[0], least)
+    padded = np.concatenate([idx, np.full(size - idx.shape[0], idx[0], idx.dtype)])
+    return padded, np.arange(size) < idx.shape[0]
+
+
+def take(tree, idx):
+    return jax.tree.map(lambda a: a[idx], tree)
+
+
+@struct.dataclass
+class Ended:
+    """The lifetimes that end this step, as a padded list of global rows.
+
+    ``valid``: the entry is a row that starts over. ``evaluated``: it was evaluated (a
+    row lost with its learner is not). ``report``: its lifetime lasted its level's whole
+    lifetime, so it is an equal-budget comparison with the antagonist: scored, reported
+    to the buffer, counted in the A2C-normalised return. A staggered first generation
+    trains η but is not reported."""
+
+    rows: jax.Array  # int32 [P]
+    valid: jax.Array  # bool [P]
+    evaluated: jax.Array  # bool [P]
+    report: jax.Array  # bool [P]
+    level_ids: jax.Array  # int32 [P]
+    levels: Any  # [P, ...]
+    final_return: jax.Array  # float32 [P]: the final policy's return
+    random_return: jax.Array  # float32 [P]: the uniform-random policy's
+    optimal_return: jax.Array  # float32 [P]: the DP optimum
+    pvl: jax.Array  # float32 [P]: positive value loss of the last meta-step
+    l1_value_loss: jax.Array  # float32 [P]
+
+    @property
+    def num(self) -> int:
+        return int(np.asarray(self.valid).sum())
+
+
+def merge_ended(parts, lost_rows=(), template_level=None) -> Ended | None:
+    """One `Ended` of several learners' (``parts``, None where a learner had none) and of
+    ``lost_rows`` (rows of learners that died: they restart, unevaluated, on levels shaped
+    like ``template_level``): valid entries in global row order, padded to a bucket.
+    None when nothing ends."""
+    parts = [jax.device_get(p) for p in parts if p is not None]
+    lost = np.asarray(lost_rows, np.int32).reshape(-1)
+    if lost.size:
+        template = parts[0].levels if parts else jax.tree.map(lambda x: np.asarray(x)[None], template_level)
+        nan = np.full(lost.size, np.nan, np.float32)
+        no = np.zeros(lost.size, bool)
+        parts.append(Ended(
+            rows=lost, valid=~no, evaluated=no, report=no, level_ids=np.full(lost.size, -1, np.int32),
+            levels=jax.tree.map(lambda a: np.repeat(np.asarray(a)[:1], lost.size, 0), template),
+            final_return=nan, random_return=nan, optimal_return=nan, pvl=nan, l1_value_loss=nan,
+        ))
+    if not parts:
+        return None
+    rows = [jax.tree.map(lambda a, v=np.asarray(p.valid): np.asarray(a)[v], p) for p in parts]
+    whole = jax.tree.map(lambda *a: np.concatenate(a), *rows)
+    if whole.rows.size == 0:
+        return None
+    order = np.argsort(whole.rows, kind="stable")
+    padded, valid = pad_rows(order)
+    return take(whole, padded).replace(valid=valid, evaluated=whole.evaluated[padded] & valid,
+                                       report=whole.report[padded] & valid)
+
+
+class LearnerPhase:
+    """K updates of a batch of lifetimes, the meta-gradient, and the evaluation of the
+    rows that end; `restart` applies a `Restarts` record. Holds the static pieces and the
+    jitted functions; all state is in the arguments."""
+
+    def __init__(self, env, agent, rule, meta_cfg, eval_episodes: int):
+        self.env, self.agent, self.rule, self.meta_cfg = env, agent, rule, meta_cfg
+        self.eval_episodes = eval_episodes
+        self._advance = jax.jit(
+            lambda eta, life, key, rows: lt.advance(eta, life, key, rows, env, agent, rule, meta_cfg)
+        )
+        self._evaluate = jax.jit(jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0)))
+        self._restart = jax.jit(lambda life, r, offset: lt.restart(life, r, offset, env, agent, rule, meta_cfg))
+
+    def evaluate_row(self, key, row, params, level):
+        """One ended lifetime at global ``row``: its final policy's return, the random
+        policy's, the DP optimum (keys ``fold_in(key, row)``)."""
+        k_agent, k_random = jax.random.split(jax.random.fold_in(key, row.astype(jnp.uint32)))
+        n = self.eval_episodes
+        final = evaluate_returns(k_agent, self.env, agent_policy(self.agent, params), level, n)
+        return final, random_policy_return(k_random, self.env, level, n), optimal_return(level)
+
+    def step(self, eta, life: lt.Lifetimes, key, offset: int = 0):
+        """The learner phase on the rows ``offset … offset+B−1`` held in ``life``.
+        Returns ``(grad_sum, count, metrics [B], ended: Ended | None, life)``; the ended
+        rows keep their final agents until the next `restart`."""
+        k_advance, k_eval = jax.random.split(key)
+        rows = offset + np.arange(life.size, dtype=np.int32)
+        grad_sum, life, metrics, ended = self._advance(eta, life, k_advance, jnp.asarray(rows))
+        idx = np.nonzero(np.asarray(ended))[0]
+        record = None
+        if idx.size:
+            padded, valid = pad_rows(idx, least=1)
+            levels = take(life.levels, padded)
+            final, rand, opt = self._evaluate(k_eval, jnp.asarray(rows[padded]), take(life.agents.params, padded), levels)
+            full = np.asarray(life.full)[padded]
+            record = Ended(
+                rows=rows[padded], valid=valid, evaluated=valid, report=valid & full,
+                level_ids=np.asarray(life.level_ids)[padded], levels=levels,
+                final_return=final, random_return=rand, optimal_return=opt,
+                pvl=np.asarray(metrics["pvl"])[padded], l1_value_loss=np.asarray(metrics["l1_value_loss"])[padded],
+            )
+        return grad_sum, life.size, metrics, record, life
+
+    def restart(self, life: lt.Lifetimes, restarts: lt.Restarts | None, offset: int = 0) -> lt.Lifetimes:
+        """``life`` with the entries of ``restarts`` for its rows applied (None: unchanged)."""
+        if restarts is None:
+            return life
+        return self._restart(life, restarts, jnp.int32(offset))
+
+
+def sum_gradients(grad_sums: list):
+    """Σᵢ gᵢ of several learners' summed meta-gradients, accumulated in float64 (so the
+    order of learners does not matter to float error), in the gradient's own dtype."""
+    return jax.tree.map(
+        lambda *g: np.sum([np.asarray(x, np.float64) for x in g], axis=0).astype(np.asarray(g[0]).dtype), *grad_sums
+    )

@@ -1,0 +1,165 @@
+"""Fault recovery of the Ray engine: a learner or the buffer actor that dies.
+
+* A learner found dead (a call on it fails with `RayActorError`) is replaced by a new
+  actor. The step in which that is found adds the survivors' gradients only. The dead
+  learner's rows are *lost*: none of them is evaluated or reported (not even one that was
+  due to end); they go through the curriculum phase as unevaluated rows and all restart
+  on the replacement as fresh lifetimes (age 0, θ ~ p(θ)) on newly handed-out levels,
+  exactly as ended rows restart. From then on the run is a valid run, but no longer the
+  one an uninterrupted run would have given.
+* The buffer actor found dead is recreated from the buffer and antagonist cache of the
+  last snapshot (kept in the object store, not here), with the in-flight record the
+  learners hold now, the id counter moved past every id handed out, and the antagonists
+  of live levels missing from that cache trained again. What happened to the buffer
+  since the snapshot is lost.
+Fault-path keys are the current key folded with a count of faults: not part of the
+uninterrupted run's key stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+
+@dataclasses.dataclass
+class FaultLog:
+    dead: set = dataclasses.field(default_factory=set)  # learners found dead, not yet replaced
+    learners_replaced: int = 0
+    buffer_restores: int = 0
+
+    def metrics(self, lost_rows: int) -> dict:
+        return {
+            "fault/learners_replaced": self.learners_replaced,
+            "fault/buffer_restores": self.buffer_restores,
+            "fault/lost_lifetimes": lost_rows,
+        }
+
+
+def wait(engine) -> None:
+    """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
+    import ray
+
+    pending, engine.pending = engine.pending, []
+    buffer_died = False
+    for who, ref in pending:
+        try:
+            ray.get(ref)
+        except ray.exceptions.RayActorError:
+            if who < 0:
+                buffer_died = True
+            else:
+                engine.faults.dead.add(who)
+    if buffer_died:
+        restore_buffer(engine)
+
+
+def call_buffer(engine, method: str, *args):
+    """A call on the buffer actor; if it has died, recreate it and call again."""
+    import ray
+
+    try:
+        return ray.get(getattr(engine.buffer, method).remote(*args))
+    except ray.exceptions.RayActorError:
+        restore_buffer(engine)
+        return ray.get(getattr(engine.buffer, method).remote(*args))
+
+
+def curriculum_call(engine, key, antagonist_key, lost_rows, ended_refs):
+    """The buffer's one call of a step: ``(Restarts ref, report)``. The `Ended` objects
+    go from the learners to the buffer by reference; the `Restarts` stay in the object
+    store for the learners. A buffer that died is restored and the call made again."""
+    import ray
+
+    while True:
+        restarts, report = engine.buffer.curriculum_step.options(num_returns=2).remote(
+            key, antagonist_key, lost_rows, *ended_refs
+        )
+        try:
+            return restarts, ray.get(report)
+        except ray.exceptions.RayActorError:
+            restore_buffer(engine)
+
+
+def replace_learners(engine, dead, restarts) -> None:
+    """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
+    (a ref of the `Restarts` that handed their rows new levels)."""
+    import ray
+
+    for i in dead:
+        try:
+            ray.kill(engine.learners[i])
+        except Exception:  # already gone
+            pass
+        engine.learners[i] = engine.new_learner(i)
+        engine.pending.append((i, engine.learners[i].start_fresh.remote(restarts)))
+        engine.faults.learners_replaced += 1
+        engine.faults.dead.discard(i)
+
+
+def recover_learners(engine) -> None:
+    """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
+    and onto new actors."""
+    dead = sorted(engine.faults.dead)
+    k = jax.random.fold_in(engine.key, 0x5EED0000 + engine.faults.learners_replaced)
+    k_curriculum, k_antagonist = (np.asarray(x) for x in jax.random.split(k))
+    lost = np.concatenate([engine.rows_of(i) for i in dead])
+    restarts, report = curriculum_call(engine, k_curriculum, k_antagonist, lost, [])
+    engine.next_id = max(engine.next_id, report["next_id"])
+    replace_learners(engine, dead, restarts)
+
+
+def gather_lifetimes(engine) -> list:
+    """Every learner's rows (restarts applied), replacing learners found dead first."""
+    import ray
+
+    while True:
+        engine.flush_restarts()
+        wait(engine)
+        if engine.faults.dead:
+            recover_learners(engine)
+            continue
+        parts = []
+        for i, lr in enumerate(engine.learners):
+            try:
+                parts.append(ray.get(lr.lifetimes.remote()))
+            except ray.exceptions.RayActorError:
+                engine.faults.dead.add(i)
+        if not engine.faults.dead:
+            return parts
+
+
+def restore_buffer(engine) -> None:
+    """Recreate the buffer actor from the last snapshot's buffer and cache, with the
+    in-flight record of the rows the learners hold now."""
+    import ray
+
+    try:
+        ray.kill(engine.buffer)
+    except Exception:
+        pass
+    engine.buffer = engine.new_buffer()
+    engine.pending = [(who, ref) for who, ref in engine.pending if who >= 0]  # the dead actor's calls
+    engine.faults.buffer_restores += 1
+    engine.flush_restarts()
+    wait(engine)
+    size = engine.trainer.cfg.num_lifetimes
+    live_ids = np.full(size, -1, np.int32)
+    levels = None
+    for i, lr in enumerate(engine.learners):
+        try:
+            ids, lv = ray.get(lr.live.remote())
+        except ray.exceptions.RayActorError:  # its rows restart as lost rows
+            engine.faults.dead.add(i)
+            continue
+        rows = engine.rows_of(i)
+        live_ids[rows] = ids
+        if levels is None:
+            levels = jax.tree.map(lambda a: np.repeat(np.asarray(a)[:1], size, 0), lv)
+        for leaf, part in zip(jax.tree.leaves(levels), jax.tree.leaves(lv)):
+            leaf[rows] = part
+    k = np.asarray(jax.random.fold_in(engine.key, 0x0B0F0000 + engine.faults.buffer_restores))
+    ray.get(engine.buffer.restore.remote(engine.saved, live_ids, levels, engine.next_id, k))
+    engine.buffer_stats = ray.get(engine.buffer.stats.remote())
