@@ -11,10 +11,10 @@ end in a step (≈ 1.86 per learner at the paper's lifetime range: see docs/clus
 Every figure is the median of ``--repeats`` calls after one that compiles.
 
 Figures:
-  coordinator_average_gradients_s  Σ nᵢgᵢ/Σ nᵢ of N meta-gradients (float64, host)
-  coordinator_apply_s              the jitted clip + Adam + non-finite guard on η
-  buffer_score_report_sample_s     the buffer call's core: score the ended lifetimes,
-                                   report them, draw their replacement levels
+  coordinator_sum_gradients_s      Σᵢ gᵢ of N summed meta-gradients (float64, host)
+  coordinator_apply_s              the jitted mean, clip, Adam and non-finite guard on η
+  buffer_curriculum_phase_s        the buffer call's core (`Curriculum.phase`): score the
+                                   ended lifetimes, report them, hand out their levels
   buffer_cache_lookup_s            the antagonist returns of the ended lifetimes' levels
   buffer_cache_refresh_s           prune the cache to the live ids, fold in fresh returns
   meta_gradient_bytes              η's size in float32 (one meta-gradient)
@@ -48,28 +48,31 @@ def median_seconds(fn, repeats: int) -> float:
 
 def filled_buffer(trainer, key):
     """The buffer at capacity: generated levels with random scores, reported in chunks."""
-    cap = trainer.sampler.capacity
-    buffer = trainer.sampler.init(trainer.generate(jax.random.PRNGKey(0)))
+    sampler = trainer.curriculum.sampler
+    cap, L = sampler.capacity, trainer.cfg.num_lifetimes
+    buffer = sampler.init(trainer.generate(jax.random.PRNGKey(0)), L)
     k_levels, k_scores = jax.random.split(key)
     levels = jax.jit(jax.vmap(trainer.generate))(jax.random.split(k_levels, cap))
     scores = np.asarray(jax.random.normal(k_scores, (cap,)), np.float32)
+    report = jax.jit(sampler.report_batch)
     chunk = 500
     for start in range(0, cap, chunk):
         idx = np.arange(start, min(start + chunk, cap))
         pad = np.concatenate([idx, np.full(chunk - idx.size, idx[0])])
         valid = np.arange(chunk) < idx.size
-        buffer, _ = trainer._report(
+        buffer, _ = report(
             buffer, jax.tree.map(lambda a: a[pad], levels), jnp.asarray(scores[pad]), jnp.asarray(pad, jnp.int32), valid
         )
-    buffer = buffer.replace(next_id=jnp.int32(cap))
+    # Every row holds a level: the first L stored ones (so replays must avoid them).
+    buffer = buffer.replace(next_id=jnp.int32(cap), live_ids=jnp.arange(L, dtype=jnp.int32) % cap)
     return buffer, levels
 
 
 def main(argv=None) -> None:
     from groove_core.lpg.network import init_lpg
-    from groove_core.metatrain import _take, pad_rows, trainer_for
+    from groove_core.metatrain import trainer_for
+    from groove_core.phases import Ended, pad_rows, sum_gradients, take
     from services import config
-    from services.coordinator import average_gradients
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--learners", type=int, default=8)
@@ -79,48 +82,46 @@ def main(argv=None) -> None:
 
     job = config.resolve("paper", flags={"num_learners": args.learners})
     trainer = trainer_for(job.global_core())
+    curriculum = trainer.curriculum
+    cap = curriculum.sampler.capacity
     L, n = job.total_lifetimes, args.ended
     cfg = {"preset": "paper", "learners": args.learners, "lifetimes": L, "ended": n,
-           "capacity": trainer.sampler.capacity, "repeats": args.repeats}
+           "capacity": cap, "repeats": args.repeats}
     rng = np.random.default_rng(0)
 
-    # -- η: averaging N gradients and applying them ----------------------------------
+    # -- η: adding N gradients and applying them -------------------------------------
     eta = jax.device_get(init_lpg(jax.random.PRNGKey(0), trainer.rule))
     grads = [jax.tree.map(lambda a: rng.normal(size=a.shape).astype(a.dtype), eta) for _ in range(args.learners)]
-    counts = [job.per_learner] * args.learners
-    emit("coordinator_average_gradients_s", median_seconds(lambda: average_gradients(grads, counts), args.repeats), "s", **cfg)
+    emit("coordinator_sum_gradients_s", median_seconds(lambda: sum_gradients(grads), args.repeats), "s", **cfg)
     apply = jax.jit(trainer.apply_gradient)  # what RayEngine jits
     opt_state = trainer.optimizer.init(eta)
-    emit("coordinator_apply_s", median_seconds(lambda: apply(eta, opt_state, grads[0]), args.repeats), "s", **cfg)
+    emit("coordinator_apply_s", median_seconds(lambda: apply(eta, opt_state, grads[0], L), args.repeats), "s", **cfg)
     size = sum(np.asarray(a).size * 4 for a in jax.tree.leaves(eta))
     emit("meta_gradient_bytes", float(size), "bytes", **cfg)
 
     # -- the buffer call ---------------------------------------------------------------
     buffer, stored = filled_buffer(trainer, jax.random.PRNGKey(1))
-    rows = np.sort(rng.choice(trainer.sampler.capacity, n, replace=False))
+    rows = np.sort(rng.choice(min(cap, L), n, replace=False)).astype(np.int32)  # rows hold levels id = row
     padded, valid = pad_rows(rows)
-    ended_levels, ended_ids = _take(stored, padded), np.asarray(padded, np.int32)
-    final, optimal = rng.uniform(0, 1, n), rng.uniform(1, 2, n)
-    ant, count = rng.uniform(0, 1, n), np.ones(n, np.int32)
-    zeros = np.zeros(n)
+    f = lambda lo, hi: rng.uniform(lo, hi, padded.size).astype(np.float32)  # noqa: E731
+    ended = Ended(rows=padded, valid=valid, evaluated=valid, report=valid, level_ids=padded,
+                  levels=take(stored, padded), final_return=f(0, 1), random_return=f(0, 0.1),
+                  optimal_return=f(1, 2), pvl=f(0, 1), l1_value_loss=f(0, 1))
+    cache = _full_cache(trainer, L)
     keys = iter(jax.random.split(jax.random.PRNGKey(2), args.repeats + 1))
 
-    def curriculum():
+    def curriculum_phase():
         # The same buffer each time: a step's cost, not a run's drift.
-        return trainer.score_report_sample(
-            next(keys), buffer, ended_levels, ended_ids, valid, final, optimal, ant, count, zeros, zeros, valid
-        )[0]
+        return curriculum.phase(buffer, cache, ended, next(keys))[0]
 
-    emit("buffer_score_report_sample_s", median_seconds(curriculum, args.repeats), "s", **cfg)
-
-    cache = _full_cache(trainer, L)
-    emit("buffer_cache_lookup_s", median_seconds(lambda: trainer.cache_lookup(cache, rows), args.repeats), "s", **cfg)
-    live = np.arange(trainer.sampler.capacity, trainer.sampler.capacity + L, dtype=np.int32)
-    prune_ids = jnp.concatenate([jnp.asarray(buffer.ids), jnp.asarray(live)])
+    emit("buffer_curriculum_phase_s", median_seconds(curriculum_phase, args.repeats), "s", **cfg)
+    emit("buffer_cache_lookup_s", median_seconds(lambda: curriculum.cache_lookup(cache, rows), args.repeats), "s", **cfg)
+    live = np.arange(cap, cap + L, dtype=np.int32)
+    keep = np.concatenate([np.asarray(buffer.ids), live])
     rets = rng.normal(size=n).astype(np.float32)
 
     def refresh():
-        return trainer.cache_update(trainer._prune(cache, prune_ids), live[:n], rets)
+        return curriculum.cache_update(curriculum.prune(cache, keep), live[:n], rets)
 
     emit("buffer_cache_refresh_s", median_seconds(refresh, args.repeats), "s", **cfg)
 
@@ -129,10 +130,11 @@ def _full_cache(trainer, num_lifetimes: int):
     """The antagonist cache as a long run holds it: every stored and live level scored."""
     from groove_core.curriculum import antagonist_cache
 
-    cap = trainer.sampler.capacity
-    cache = antagonist_cache.init(cap + 2 * num_lifetimes)
+    curriculum = trainer.curriculum
+    cap = curriculum.sampler.capacity
+    cache = antagonist_cache.init(curriculum.cache_capacity)
     ids = np.arange(cap + num_lifetimes, dtype=np.int32)
-    return trainer.cache_update(cache, ids, np.zeros(ids.size, np.float32))
+    return curriculum.cache_update(cache, ids, np.zeros(ids.size, np.float32))
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ Figures, per N:
                                   (more scorers, or cores for them, remove it)
   scaling_outside_learners_fraction  the two together: Σ (step − slowest learner) ÷ Σ step
   scaling_phase_seconds           mean seconds per step of each coordinator phase
-                                  (config.phase names it; see `RayEngine._step`)
+                                  (config.phase names it; see `ray_engine.RayEngine._step`)
 The learners time their own jitted work (``block_until_ready`` around the restarts of their
 rows, the meta-gradient and the evaluation of the rows that end)
 and return it with their gradient.
@@ -56,7 +56,9 @@ from env_throughput import emit  # noqa: E402
 def measure(n: int, args) -> None:
     from groove_core.metatrain import trainer_for
     from services import config
-    from services.coordinator import RayEngine, _Window
+    from services import faults
+    from services.coordinator import _Window
+    from services.ray_engine import RayEngine
 
     job = config.resolve(
         args.preset,
@@ -76,7 +78,7 @@ def measure(n: int, args) -> None:
         window = _Window(engine.trainer.transitions_per_step())
         log = queue.Queue()  # stands in for the tracker's queue
         step_s, learner_s, phases = [], [], {}
-        stats0 = engine._buffer("stats")
+        stats0 = faults.call_buffer(engine, "stats")
         for _ in range(args.steps):
             t0 = time.perf_counter()
             metrics = engine.step()
@@ -86,7 +88,7 @@ def measure(n: int, args) -> None:
             learner_s.append(engine.timings["learner_max"])
             for k, v in engine.timings.items():
                 phases[k] = phases.get(k, 0.0) + v  # a phase a step skipped counts 0
-        stats1 = engine._buffer("stats")
+        stats1 = faults.call_buffer(engine, "stats")
         waits = stats1["scorer/waits"] - stats0["scorer/waits"]
         wait_s = stats1["scorer/wait_s"] - stats0["scorer/wait_s"]
     finally:
@@ -99,7 +101,7 @@ def measure(n: int, args) -> None:
         "overrides": args.override,
         "scorers": args.scorers,
         "steps": args.steps,
-        "cpus_per_actor": engine._scorer_cpus,
+        "cpus_per_actor": engine.cpu_share,
     }
     k = job.meta.num_inner_updates
     emit("scaling_meta_steps_per_s", args.steps / total, "meta-steps/s", **cfg)

@@ -186,7 +186,8 @@ class MetaTrainer:
         life = state.lifetimes
         first = lt.Restarts(rows=jnp.arange(life.size), valid=jnp.ones(life.size, bool), levels=life.levels,
                             level_ids=life.level_ids, key=k_ant)
-        cache = self.curriculum.score_handed_out(k_ant, state.cache, state.buffer, first, np.zeros(life.size, bool))
+        keep = self.curriculum.keep_ids(state.buffer)
+        cache = self.curriculum.score_handed_out(k_ant, state.cache, keep, first, np.zeros(life.size, bool))
         return state.replace(cache=cache)
 
     # -- one meta-step --------------------------------------------------------------------
@@ -201,7 +202,8 @@ class MetaTrainer:
         num_evaluated = 0
         if ended is not None:
             buffer, restarts, outcome = self.curriculum.phase(buffer, cache, ended, k_curriculum)
-            cache = self.curriculum.score_handed_out(k_antagonist, cache, buffer, restarts, outcome["replayed"])
+            keep = self.curriculum.keep_ids(buffer)
+            cache = self.curriculum.score_handed_out(k_antagonist, cache, keep, restarts, outcome["replayed"])
             life = self.learner.restart(life, restarts)
             out.update(step_metrics.ended(ended, outcome, self.needs_antagonist))
             num_evaluated = int(np.asarray(ended.evaluated).sum())

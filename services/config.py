@@ -288,7 +288,7 @@ def validate(cfg: TrainJobConfig) -> None:
     except ValueError as e:
         raise UsageError(f"config section 'levels': {e}") from None
     try:
-        cfg.curriculum.sampler()
+        cfg.curriculum.sampler(cfg.total_lifetimes)
     except ValueError as e:
         raise UsageError(f"config section 'curriculum': {e}") from None
 

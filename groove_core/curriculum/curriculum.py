@@ -143,11 +143,12 @@ class Curriculum:
         mean, count = self._lookup(cache, padded)
         return np.asarray(mean)[valid], np.asarray(count)[valid]
 
-    def score_handed_out(self, key, cache, buffer: BufferState, restarts: lt.Restarts, replayed):
-        """Forget the antagonists of levels neither stored nor in flight (so the cache's
-        LRU eviction never reaches a live entry), then train and fold in the runs
-        `seeds_to_train` asks for. The synchronous form of what the Ray scorers do."""
-        cache = self.prune(cache, self.keep_ids(buffer))
+    def score_handed_out(self, key, cache, keep_ids, restarts: lt.Restarts, replayed):
+        """Forget the antagonists of levels not in ``keep_ids`` (`keep_ids` of the buffer:
+        so the cache's LRU eviction never reaches a live entry), then train and fold in
+        the runs `seeds_to_train` asks for the handed-out levels of ``restarts``
+        (``replayed`` [P]). The synchronous form of what the Ray scorers do."""
+        cache = self.prune(cache, keep_ids)
         ids = np.asarray(restarts.level_ids)
         seeds = self.seeds_to_train(restarts, replayed, self.cache_lookup(cache, ids)[1])
         if not seeds.any():

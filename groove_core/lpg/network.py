@@ -3,7 +3,11 @@
 Per transition t it reads x_t = [r_t, d_t, γ, π_θ(a_t|s_t), e(y_θ(s_t)), e(y_θ(s_t+1))],
 where e (``y_embed``) is one small embedding shared by both bootstrap vectors, so the
 rule sees y only through a scalar it learned to read from it (which keeps it
-invariant to the agent's state space). The RNN runs from the last step to the first,
+invariant to the agent's state space). As in the public code, e's *output* for y_{t+1}
+is zero where d_t = 1 (the episode ended at t, by termination or time limit: s_{t+1}
+belongs to the next episode and must not be bootstrapped from), and the RNN's output
+passes a ReLU before the two heads. Unlike the public code, x_t keeps γ (the LPG paper
+has it; with one γ throughout it is a constant input). The RNN runs from the last step to the first,
 so each output can look at the future of its own episode, as a return does; its state
 is reset where an episode ended (d_t), so an output never sees the next episode.
 
@@ -88,7 +92,8 @@ class LPGNetwork(nn.Module):
         # One embedding module applied to both: e(y_t) and e(y_t+1) share weights.
         embed = _YEmbed(self.embed_width, name="y_embed")
         gamma = jnp.broadcast_to(jnp.asarray(inputs.gamma, dtype), rewards.shape)
-        x = jnp.stack([rewards, dones, gamma, pi_a, embed(y_t), embed(y_tp1)], axis=-1)  # [T, B, 6]
+        e_tp1 = jnp.where(dones > 0, 0.0, embed(y_tp1))  # nothing to bootstrap across an episode end
+        x = jnp.stack([rewards, dones, gamma, pi_a, embed(y_t), e_tp1], axis=-1)  # [T, B, 6]
 
         n = x.shape[1]
         if self.cell == "lstm":
@@ -96,6 +101,7 @@ class LPGNetwork(nn.Module):
         else:
             carry = jnp.zeros((n, self.hidden), dtype)
         _, h = _BackwardScan(self.hidden, self.cell, name="rnn")(carry, (x, inputs.dones.reshape(t, -1)))
+        h = nn.relu(h)
         pi_hat = nn.Dense(1, name="pi_hat")(h)[..., 0]
         y_logits = nn.Dense(self.y_dim, name="y_hat")(h)
         return pi_hat.reshape((t,) + batch), y_logits.reshape((t,) + batch + (self.y_dim,))

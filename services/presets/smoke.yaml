@@ -14,7 +14,7 @@ levels:
   max_size: 5
   max_walls: 4
   max_steps_range: [10, 50]
-  lifetime_range: [10, 20]   # agent updates: a lifetime ends every few meta-steps
+  lifetime_range: [4, 10]   # agent updates: a full lifetime ends within 2-5 meta-steps
 curriculum:
   capacity: 16
   replay_prob: 0.5

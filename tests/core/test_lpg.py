@@ -105,6 +105,23 @@ def test_network_resets_at_episode_ends(net_and_params):
     assert abs(float(pi2[end, 0] - pi0[end, 0])) > 1e-7
 
 
+def test_network_does_not_bootstrap_across_an_episode_end(net_and_params):
+    """y_θ(s_{t+1}) where d_t = 1 is the next episode's first state: its embedding is
+    zeroed, so changing it changes no output; where d_t = 0 it does."""
+    _, params, apply = net_and_params
+    dones = jnp.zeros((T, B), bool).at[2, 0].set(True)
+    base = _inputs(jax.random.PRNGKey(6), dones)
+    other = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(7), base.y_tp1.shape), axis=-1)
+    at_end = jnp.zeros((T, B), bool).at[2, 0].set(True)[..., None]
+    pi0, y0 = apply(params, base)
+    pi1, y1 = apply(params, base.replace(y_tp1=jnp.where(at_end, other, base.y_tp1)))
+    np.testing.assert_array_equal(pi1, pi0)
+    np.testing.assert_array_equal(y1, y0)
+    not_end = jnp.zeros((T, B), bool).at[2, 1].set(True)[..., None]
+    pi2, _ = apply(params, base.replace(y_tp1=jnp.where(not_end, other, base.y_tp1)))
+    assert abs(float(pi2[2, 1] - pi0[2, 1])) > 1e-7
+
+
 # --- the rule ---------------------------------------------------------------------
 
 

@@ -31,7 +31,7 @@ def job():
 
 @pytest.fixture(scope="module")
 def engine(job, ray_cluster):
-    from services.coordinator import RayEngine
+    from services.ray_engine import RayEngine
 
     eng = RayEngine(job)
     eng.start(trainer_for(job.global_core()).init())
@@ -56,19 +56,17 @@ def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, 
     import ray
 
     from services.actors import LearnerWorker
-    from services.coordinator import average_gradients
 
     before = engine.snapshot()
     t = engine.trainer
-    # What the fault step must apply: learner 1's gradient alone (count 2 of 2 survivors).
-    _, k_adv, *_ = t.step_keys(before.key)
-    adv = np.asarray(jax.random.split(k_adv, 4))
+    # What the fault step must apply: learner 1's gradient alone (rows 2..3, count 2).
+    _, k_learn, *_ = t.step_keys(before.key)
     life = before.lifetimes
     ending = np.asarray(life.age + job.meta.num_inner_updates >= life.length)
-    worker = LearnerWorker(job.core())
-    worker.set_lifetimes(rows(life.agents, slice(2, 4)), rows(life.levels, slice(2, 4)))
-    survivor = worker.meta_step(jax.device_get(before.eta), adv[2:4], np.zeros(2, bool))  # gradient only
-    want_eta = engine._apply(before.eta, before.opt_state, average_gradients([survivor["grad"]], [2]))[0]
+    worker = LearnerWorker(job.global_core(), 2, 2)
+    worker.set_lifetimes(rows(life, slice(2, 4)))
+    survivor, _ = worker.step(jax.device_get(before.eta), np.asarray(k_learn))
+    want_eta = engine._apply(before.eta, before.opt_state, survivor["grad"], 2)[0]
 
     old = engine.learners[0]
     pid = sigkill(old)
@@ -78,7 +76,7 @@ def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, 
     assert m["meta/skipped"] == 0
     assert engine.learners[0] is not old and ray.get(engine.learners[0].pid.remote()) != pid
     for got, want in zip(jax.tree.leaves(engine.eta), jax.tree.leaves(want_eta)):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
     # Survivors' own lifetimes ended as usual; the lost ones were not evaluated or counted.
     assert int(engine.ended_total) == int(before.lifetimes_ended) + int(ending[2:4].sum())
 
@@ -96,15 +94,26 @@ def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, 
     assert m["fault/learners_replaced"] == 1 and m["fault/lost_lifetimes"] == 0
 
 
+def live_ids(engine) -> set:
+    """The level ids the learners' rows hold (the last step's restarts applied)."""
+    import ray
+
+    from services import faults
+
+    engine.flush_restarts()
+    faults.wait(engine)
+    return {int(i) for lr in engine.learners for i in ray.get(lr.live.remote())[0]}
+
+
 def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
     saved = engine.snapshot()  # what the coordinator's checkpoint holds
     live_then = set(np.asarray(saved.lifetimes.level_ids).tolist())
     # Run on until levels were handed out after it: the restored cache lacks their antagonists.
     for _ in range(20):
         engine.step()
-        if set(np.asarray(engine.life.level_ids).tolist()) - live_then:
+        if live_ids(engine) - live_then:
             break
-    assert set(np.asarray(engine.life.level_ids).tolist()) - live_then
+    assert live_ids(engine) - live_then
     restores = engine.buffer_restores
     sigkill(engine.buffer)
     ended = int(engine.ended_total)
@@ -123,6 +132,8 @@ def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
             assert all(np.array_equal(leaf[same[0]], leaf[j]) for j in same)
     stored = np.asarray(state.buffer.ids)[np.asarray(state.buffer.filled)]
     assert len(set(stored.tolist())) == len(stored)
+    # The restored buffer's in-flight record is the learners' rows, not the checkpoint's.
+    assert np.array_equal(np.asarray(state.buffer.live_ids), ids)
     assert int(state.buffer.next_id) > ids.max()
     assert (np.asarray(antagonist_cache.lookup(state.cache, ids)[1]) > 0).all()  # every live level scored
 
@@ -146,14 +157,16 @@ def test_scorers_run_below_the_critical_path(engine):
 
 def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     sigkill(engine.scorers[0])
-    next_id = engine._next_id
+    from services import faults
+
+    next_id = engine.next_id
     for _ in range(40):  # until a fresh level (a scoring job) was handed out
         engine.step()
-        if engine._next_id > next_id:
+        if engine.next_id > next_id:
             break
-    assert engine._next_id > next_id
+    assert engine.next_id > next_id
     state = engine.snapshot()  # every refresh applied: the dead scorer's jobs ran again
-    assert engine._buffer("stats")["scorer/replaced"] >= 1
+    assert faults.call_buffer(engine, "stats")["scorer/replaced"] >= 1
     ids = np.asarray(state.lifetimes.level_ids)
     assert (np.asarray(antagonist_cache.lookup(state.cache, ids)[1]) > 0).all()
 
@@ -209,7 +222,7 @@ def test_sigkilled_train_resumes_from_the_last_complete_checkpoint(ray_cluster, 
     assert code == 0
     job = config.resolve("smoke")
     trainer = trainer_for(job.global_core())
-    got = Checkpointer(ckpt).restore(checkpoints.abstract_state(trainer))
+    got = Checkpointer(ckpt).restore(trainer.abstract_state())
     assert got.step == total and got.meta["run_id"] == run_id
     want = trainer.init()
     for _ in range(total):

@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 SHARDED = textwrap.dedent(
     """
     import json, jax, numpy as np
+    from groove_core import lifetimes as lt
     from services import config
     from services.actors import LearnerWorker
     from groove_core.metatrain import trainer_for
@@ -32,25 +33,27 @@ SHARDED = textwrap.dedent(
     job = config.resolve("smoke")  # one learner of 4 lifetimes
     state = trainer_for(job.global_core()).init()
     life = jax.device_get(state.lifetimes)
+    k_inner = job.meta.num_inner_updates
+    # Rows 0 and 3 end with the first step.
+    life = life.replace(age=np.where(np.array([True, False, False, True]), life.length - k_inner, 0).astype(np.int32))
     eta = jax.device_get(state.eta)
-    k = jax.random.split(jax.random.PRNGKey(3), 6)
-    keys = [np.asarray(jax.random.split(x, 4)) for x in k[:3]]
-    ending = np.array([True, False, False, True])
-    eval_keys = (np.asarray(jax.random.split(k[3], 2)), np.asarray(jax.random.split(k[4], 2)))
-    restart_keys = np.asarray(jax.random.split(k[5], 2))
+    k = [np.asarray(x) for x in jax.random.split(jax.random.PRNGKey(3), 3)]
+    restarts = lt.Restarts(rows=np.array([0, 3], np.int32), valid=np.ones(2, bool),
+                           levels=jax.tree.map(lambda x: x[[1, 2]], life.levels),
+                           level_ids=np.array([50, 51], np.int32), key=k[2])
     out = {}
     for shard in (True, False):
-        w = LearnerWorker(job.core(), shard=shard)
-        w.set_lifetimes(life.agents, life.levels)
-        a = w.meta_step(eta, keys[0], ending, eval_keys)
-        w.restart(np.array([0, 3]), restart_keys, jax.tree.map(lambda x: x[[1, 2]], life.levels))
-        b = w.meta_step(eta, keys[1], np.zeros(4, bool))
-        leaf = jax.tree.leaves(w.agents)[0]
+        w = LearnerWorker(job.global_core(), 0, 4, shard=shard)
+        w.set_lifetimes(life)
+        a, ended = w.step(eta, k[0])
+        b, _ = w.step(eta, k[1], restarts)
+        leaf = jax.tree.leaves(w.life.agents)[0]
         out[shard] = {
             "devices": len(leaf.sharding.device_set),
             "grads": [np.asarray(g).ravel().tolist() for g in jax.tree.leaves((a["grad"], b["grad"]))],
-            "ended": {n: np.asarray(v).tolist() for n, v in a["ended"].items()},
-            "agents": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(w.get_agents())],
+            "ended": {n: np.asarray(getattr(ended, n))[np.asarray(ended.valid)].tolist()
+                      for n in ("rows", "final_return", "random_return", "optimal_return")},
+            "agents": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(w.lifetimes().agents)],
         }
     print("RESULT " + json.dumps(out))
     """
@@ -72,7 +75,8 @@ def test_sharded_learner_equals_unsharded():
     for name in ("grads", "agents"):
         for a, b in zip(sharded[name], plain[name]):
             np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6, err_msg=name)
-    for key in ("final", "random", "optimal"):
+    assert sharded["ended"]["rows"] == plain["ended"]["rows"] == [0, 3]
+    for key in ("final_return", "random_return", "optimal_return"):
         np.testing.assert_allclose(sharded["ended"][key], plain["ended"][key], rtol=1e-6, atol=1e-6)
     assert any(np.abs(np.asarray(g)).max() > 0 for g in plain["grads"])  # a gradient, not zeros
 
@@ -115,9 +119,9 @@ def test_coordinator_costs_benchmark_reports_its_figures():
         coordinator_costs.main(["--learners", "1", "--ended", "3", "--repeats", "1"])
     rows = {r["figure"]: r for r in map(json.loads, buf.getvalue().splitlines())}
     assert set(rows) == {
-        "coordinator_average_gradients_s", "coordinator_apply_s", "meta_gradient_bytes",
-        "buffer_score_report_sample_s", "buffer_cache_lookup_s", "buffer_cache_refresh_s",
+        "coordinator_sum_gradients_s", "coordinator_apply_s", "meta_gradient_bytes",
+        "buffer_curriculum_phase_s", "buffer_cache_lookup_s", "buffer_cache_refresh_s",
     }
     assert all(r["value"] > 0 for r in rows.values())
     assert rows["meta_gradient_bytes"]["value"] == 271_786 * 4  # η of the paper's LSTM-256 LPG
-    assert rows["buffer_score_report_sample_s"]["config"]["capacity"] == 4000
+    assert rows["buffer_curriculum_phase_s"]["config"]["capacity"] == 4000

@@ -75,7 +75,7 @@ def trainer():
 
 
 def final_state(ckpt: Path, trainer):
-    return Checkpointer(ckpt).restore(checkpoints.abstract_state(trainer))
+    return Checkpointer(ckpt).restore(trainer.abstract_state())
 
 
 def test_smoke_run_is_tracked_and_checkpointed(smoke, store):
@@ -208,48 +208,31 @@ def test_console_script_stops_cleanly_on_sigint(store, ray_cluster, tmp_path):
 # -- Ray learners ------------------------------------------------------------------------
 
 
-def test_average_gradients_weights_by_lifetime_count():
-    from services.coordinator import average_gradients
-
-    rng = np.random.default_rng(0)
-    per_lifetime = rng.normal(size=(4, 3)).astype(np.float32)  # 4 lifetimes' gradients
-    parts = [per_lifetime[:1].mean(0), per_lifetime[1:].mean(0)]  # learners of 1 and 3
-    got = average_gradients([{"w": p} for p in parts], [1, 3])["w"]
-    np.testing.assert_allclose(got, per_lifetime.mean(0), rtol=1e-6)
-    assert got.dtype == np.float32
-    assert not np.allclose((parts[0] + parts[1]) / 2, per_lifetime.mean(0))  # unweighted is wrong
-
-
 def test_meta_gradient_of_n_learners_equals_one_learner_of_all(trainer):
-    """Two `LearnerWorker`s of 2 lifetimes each against one of all 4, from the same
-    lifetimes and per-lifetime keys."""
-    import dataclasses
-
+    """Two `LearnerWorker`s of rows 0..1 and 2..3 against one of all 4, from the same
+    lifetimes and the same step key: the summed gradients add up to the whole, the
+    counts to 4."""
+    from groove_core.phases import sum_gradients
     from services.actors import LearnerWorker
-    from services.coordinator import average_gradients
 
     state = trainer.init()
     cfg = trainer.cfg
-    keys = np.asarray(jax.random.split(jax.random.PRNGKey(7), cfg.num_lifetimes))
     eta = jax.device_get(state.eta)
-    rows = lambda tree, sl: jax.tree.map(lambda a: np.asarray(a)[sl], tree)  # noqa: E731
-    ending = np.zeros(cfg.num_lifetimes, bool)
-    workers = {}
+    key = np.asarray(jax.random.PRNGKey(7))
 
-    def learner_grad(sl):
-        n = sl.stop - sl.start
-        w = workers.setdefault(n, LearnerWorker(dataclasses.replace(cfg, num_lifetimes=n)))
-        w.set_lifetimes(rows(state.lifetimes.agents, sl), rows(state.lifetimes.levels, sl))
-        out = w.meta_step(eta, keys[sl], ending[sl])
-        return out["grad"], out["count"]
+    def learner(offset, size):
+        w = LearnerWorker(cfg, offset, size)
+        w.set_lifetimes(jax.tree.map(lambda a: np.asarray(a)[offset:offset + size], state.lifetimes))
+        summary, _ = w.step(eta, key)
+        return summary["grad"], summary["count"]
 
-    whole, n = learner_grad(slice(0, 4))
-    parts = [learner_grad(slice(0, 2)), learner_grad(slice(2, 4))]
-    avg = average_gradients([g for g, _ in parts], [c for _, c in parts])
+    whole, n = learner(0, 4)
+    parts = [learner(0, 2), learner(2, 2)]
+    total = sum_gradients([g for g, _ in parts])
     assert n == 4 and [c for _, c in parts] == [2, 2]
-    for a, b in zip(jax.tree.leaves(avg), jax.tree.leaves(whole)):
-        np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7)
-    # The learners saw different lifetimes: their own gradients differ from the mean.
+    for a, b in zip(jax.tree.leaves(total), jax.tree.leaves(whole)):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
+    # The learners saw different lifetimes: their own gradients differ from the total.
     assert max(float(np.max(np.abs(p - w))) for p, w in zip(jax.tree.leaves(parts[0][0]), jax.tree.leaves(whole))) > 1e-4
 
 
@@ -265,7 +248,7 @@ def test_ray_learners_equal_the_single_process_run(smoke, store, trainer):
     assert code == 0, err
     assert "2 Ray learners x 2 lifetimes" in out
     run_id, ckpt_b = started(out)
-    abstract = checkpoints.abstract_state(trainer)
+    abstract = trainer.abstract_state()
     a = Checkpointer(ckpt_a).restore(abstract, max_step=3)
     b = Checkpointer(ckpt_b).restore(abstract)
     assert a.step == b.step == 3

@@ -60,7 +60,7 @@ def assert_trees_equal(a, b):
 
 def test_abstract_state_matches_init(trainer, run):
     _, states = run
-    abstract = checkpoints.abstract_state(trainer)
+    abstract = trainer.abstract_state()
     assert jax.tree.structure(abstract) == jax.tree.structure(states[0])
     for a, x in zip(jax.tree.leaves(abstract), jax.tree.leaves(states[0])):
         assert (a.shape, a.dtype) == (x.shape, x.dtype)
@@ -68,13 +68,13 @@ def test_abstract_state_matches_init(trainer, run):
 
 def test_round_trip_is_exact_leaf_by_leaf(trainer, run, tmp_path, job):
     _, states = run
-    state = states[3]  # lifetimes have ended and restarted, the buffer holds levels
-    assert int(state.lifetimes_ended) > 0 and bool(state.buffer.filled.any())
+    # Lifetimes have ended and restarted, the buffer holds levels.
+    state = next(s for s in states if int(s.lifetimes_ended) > 0 and bool(s.buffer.filled.any()))
     ckpt = Checkpointer(tmp_path / "c")
     ckpt.save(state, {"run_id": "abc", "config": config.to_dict(job)})
     ckpt.close()
-    back = Checkpointer(tmp_path / "c").restore(checkpoints.abstract_state(trainer))
-    assert isinstance(back.state, MetaTrainState) and back.step == 3
+    back = Checkpointer(tmp_path / "c").restore(trainer.abstract_state())
+    assert isinstance(back.state, MetaTrainState) and back.step == int(state.step)
     assert_trees_equal(back.state, state)
     assert back.meta["run_id"] == "abc" and back.meta["format_version"] == checkpoints.FORMAT_VERSION
     assert config.from_dict(back.meta["config"]) == job
@@ -84,7 +84,7 @@ def test_round_trip_is_exact_leaf_by_leaf(trainer, run, tmp_path, job):
 def test_resume_equals_the_uninterrupted_run(trainer, run):
     directory, states = run
     # A fresh checkpointer and state from disk; only the (stateless) trainer is shared.
-    restored = Checkpointer(directory).restore(checkpoints.abstract_state(trainer))
+    restored = Checkpointer(directory).restore(trainer.abstract_state())
     assert restored.step == SPLIT
     state = restored.state
     for _ in range(TOTAL - SPLIT):
@@ -144,13 +144,13 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous(trainer, run, tmp_
     ckpt = Checkpointer(tmp_path / "c")
     assert ckpt.steps() == [1, 2]
     with pytest.warns(CheckpointWarning, match="checkpoint 2 .* unusable"):
-        back = ckpt.restore(checkpoints.abstract_state(trainer))
+        back = ckpt.restore(trainer.abstract_state())
     assert back.step == 1
     assert_trees_equal(back.state, states[1])
     # Saving step 2 again replaces the damaged copy.
     ckpt.save(states[2], {"run_id": "r"})
     ckpt.wait()
-    assert Checkpointer(tmp_path / "c").restore(checkpoints.abstract_state(trainer)).step == 2
+    assert Checkpointer(tmp_path / "c").restore(trainer.abstract_state()).step == 2
 
 
 def test_unfinished_save_is_invisible(trainer, run, tmp_path):
@@ -159,13 +159,13 @@ def test_unfinished_save_is_invisible(trainer, run, tmp_path):
     shutil.copytree(tmp_path / "c" / "2", tmp_path / "c" / "3.orbax-checkpoint-tmp-1234")
     ckpt = Checkpointer(tmp_path / "c")
     assert ckpt.steps() == [1, 2]
-    assert ckpt.restore(checkpoints.abstract_state(trainer)).step == 2
+    assert ckpt.restore(trainer.abstract_state()).step == 2
     del states
 
 
 def test_no_usable_checkpoint_is_a_runtime_failure(trainer, run, tmp_path):
     with pytest.raises(RuntimeFailure, match="no checkpoint in"):
-        Checkpointer(tmp_path / "empty").restore(checkpoints.abstract_state(trainer))
+        Checkpointer(tmp_path / "empty").restore(trainer.abstract_state())
     _save_two(run, tmp_path / "c")
     for step in ("1", "2"):
         _damage_delete_meta(tmp_path / "c" / step)

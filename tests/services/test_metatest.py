@@ -305,3 +305,36 @@ def test_cli_checkpoint_dir_without_checkpoints_and_damaged_eta(tmp_path):
     code, _, err = cli("metatest", "--run-id", "0" * 32, "--suite", "gridworld", "--tracking-uri",
                        paths.sqlite_uri(tmp_path / "m.db"))
     assert code == 2 and "no such run" in one_line_error(err)
+
+
+def test_multi_learner_checkpoint_is_meta_tested_and_exported(tmp_path):
+    """A checkpoint of 2 learners x 2 lifetimes holds all 4 rows; metatest and export-eta
+    restore it with the run's own shape (`checkpoints.abstract_state(job)`)."""
+    job = config.resolve("smoke", overrides=["lifetimes_per_learner=2"], flags={"num_learners": 2})
+    state = trainer_for(job.global_core()).init()
+    assert state.lifetimes.size == 4 and job.core().num_lifetimes == 2
+    directory = tmp_path / "run"
+    ckpt = checkpoints.Checkpointer(directory)
+    ckpt.save(state, {"config": config.to_dict(job), "run_id": None, "preset": "smoke"})
+    ckpt.close()
+    src = metatest.load_checkpoint(directory)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(src.eta), jax.tree.leaves(state.eta)))
+    code, stdout, err = cli("metatest", "--checkpoint", str(directory), "--suite", "gridworld", "--envs", "heldout_001",
+                            *CLI_TINY, "--in-process", "--no-mlflow", "--json", str(tmp_path / "gw.json"))
+    assert code == 0, err
+    assert json.loads((tmp_path / "gw.json").read_text())["checkpoint"] == str(directory.resolve())
+    code, _, err = cli("export-eta", "--checkpoint", str(directory), "--out", str(tmp_path / "eta.groove"))
+    assert code == 0, err and (tmp_path / "eta.groove").stat().st_size > 0
+
+
+def test_checkpoint_of_another_format_is_one_line(tmp_path, monkeypatch):
+    job = config.resolve("smoke")
+    directory = tmp_path / "old"
+    monkeypatch.setattr(checkpoints, "FORMAT_VERSION", 1)  # as the groove before the phases wrote it
+    ckpt = checkpoints.Checkpointer(directory)
+    ckpt.save(trainer_for(job.global_core()).init(), {"config": config.to_dict(job), "run_id": None})
+    ckpt.close()
+    monkeypatch.undo()
+    code, _, err = cli("export-eta", "--checkpoint", str(directory), "--out", str(tmp_path / "e"))
+    assert code != 0
+    assert "another version of groove" in one_line_error(err) and "format version 1" in one_line_error(err)

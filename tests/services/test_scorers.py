@@ -1,6 +1,7 @@
 """The scorer pool's cache bookkeeping (`ScoreBook`), in process: whatever order the
 antagonist scores come back in, and whenever they are looked up, the cache equals the
-core's synchronous ``refresh_cache`` sequence, leaf for leaf."""
+core's synchronous `Curriculum.score_handed_out` sequence, leaf for leaf — replayed
+levels' extra seeds included."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from groove_core import lifetimes as lt
 from groove_core.metatrain import trainer_for
 from services import config
 from services.scorers import LocalPool, ScoreBook, Scorer
@@ -29,43 +31,45 @@ class HeldPool:
         self.released: set[int] = set()
         self.forced: list[int] = []
 
-    def submit(self, key, levels):
+    def submit(self, job):
         self.submitted += 1
         return self.submitted - 1
 
     def ready(self, handle) -> bool:
         return handle in self.released
 
-    def result(self, handle, key, levels):
+    def result(self, handle, job):
         if handle not in self.released:
             self.forced.append(handle)
-        return self.scorer.score(key, levels)
+        return self.scorer.score(*job)
 
 
 def refreshes(trainer, count=8, seed=0):
-    """Refresh arguments like the loop's: N new levels a time with new ids, some fresh
-    (the rest "replayed"), keeping the ids of the last 5 refreshes live (older ones pruned)."""
+    """Hand-outs like the loop's: N levels a time, most fresh with new ids, some replays
+    of earlier ones (which add a seed); the ids of the last 5 hand-outs are kept (older
+    ones pruned). Each: (key, keep_ids, restarts, replayed)."""
     rng = np.random.default_rng(seed)
-    cap = trainer.cfg.curriculum.capacity
-    out, ids_so_far = [], []
+    out, handed = [], []
     for i in range(count):
         keys = jax.random.split(jax.random.PRNGKey(100 + i), N + 1)
         levels = jax.device_get(jax.vmap(trainer.generate)(keys[1:]))
-        new_ids = np.arange(i * N, (i + 1) * N, dtype=np.int32)
-        fresh = rng.random(N) < 0.75
-        fresh[0] = True
-        ids_so_far.append(new_ids)
-        live = np.concatenate(ids_so_far[-5:])
-        buffer_ids = np.full(cap, -1, np.int32)
-        buffer_ids[: live.size - N] = live[: live.size - N]
-        out.append((np.asarray(keys[0]), buffer_ids, new_ids, levels, new_ids, fresh))
+        ids = np.arange(i * N, (i + 1) * N, dtype=np.int32)
+        replayed = (rng.random(N) < 0.3) & (i > 0)
+        replayed[0] = False
+        for j in np.nonzero(replayed)[0]:  # a replay of a level handed out before
+            ids[j] = rng.choice(np.concatenate(handed[-4:]))
+        handed.append(ids)
+        keep = np.unique(np.concatenate(handed[-5:]))
+        restarts = lt.Restarts(rows=np.arange(N, dtype=np.int32), valid=np.ones(N, bool), levels=levels,
+                               level_ids=ids, key=np.asarray(keys[0]))
+        out.append((np.asarray(keys[0]), keep, restarts, replayed))
     return out
 
 
 def core_caches(trainer, args):
     cache, caches = trainer.init().cache, []
-    for key, buffer_ids, live, levels, ids, fresh in args:
-        cache = trainer.refresh_cache(key, cache, buffer_ids, live, levels, ids, fresh)
+    for key, keep, restarts, replayed in args:
+        cache = trainer.curriculum.score_handed_out(key, cache, keep, restarts, replayed)
         caches.append(cache)
     return caches
 
@@ -79,12 +83,16 @@ def test_out_of_order_scores_give_the_core_cache(trainer):
     args = refreshes(trainer)
     want = core_caches(trainer, args)
     pool = HeldPool(trainer.cfg)
-    book = ScoreBook(trainer, pool, trainer.init().cache)
+    book = ScoreBook(trainer.curriculum, pool, trainer.init().cache)
+    assert any(a[3].any() for a in args)  # some replays add a seed
     for i, a in enumerate(args):
         book.refresh(*a)
         if i == 3:
             # A lifetime on a level of refresh 2 ends: only refreshes 0..2 are waited for.
-            ids = args[2][4][args[2][5]]
+            # (Ids that refresh 3 does not replay; a replayed id waits for its new seed too.)
+            ids = args[2][2].level_ids[~args[2][3]]
+            ids = ids[~np.isin(ids, args[3][2].level_ids)]
+            assert ids.size
             got = book.lookup(ids)
             ref = [np.asarray(x) for x in trainer_lookup(want[3], ids)]
             assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
@@ -107,7 +115,7 @@ def trainer_lookup(cache, ids):
 
 def test_local_pool_is_the_synchronous_core(trainer):
     args = refreshes(trainer, count=3, seed=1)
-    book = ScoreBook(trainer, LocalPool(trainer.cfg), trainer.init().cache)
+    book = ScoreBook(trainer.curriculum, LocalPool(trainer.cfg), trainer.init().cache)
     for a, want in zip(args, core_caches(trainer, args)):
         book.refresh(*a)
         assert book.in_flight == 0
