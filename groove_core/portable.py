@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
+from groove_core.agents import distributions
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
 
@@ -313,8 +314,7 @@ def train_on_gymnasium(env, rule: LPGRule, eta, *, num_updates: int, seed: int =
         def act(params, key, obs):
             key, k = jax.random.split(key)
             logits = agent.apply(params, obs).logits
-            action = jax.random.categorical(k, logits)
-            return key, action, jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            return (key, *distributions.sample(k, logits))
 
         update = jax.jit(lambda k, p, o, r, eta: rule.update(k, agent, p, o, r, eta))
         returns = np.zeros(num_envs)

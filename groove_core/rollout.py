@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from groove_core.agents import distributions
+
 
 @struct.dataclass
 class Rollout:
@@ -50,8 +52,7 @@ def collect(
         k_act, k_env = jax.random.split(k)
         obs = observe(state, params)
         logits = policy_logits(obs)
-        action = jax.random.categorical(k_act, logits)
-        log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+        action, log_prob = distributions.sample(k_act, logits)
         state, reward, done, info = step(jax.random.split(k_env, num_envs), state, action, params)
         return state, (obs, action, reward, done, log_prob, info["episode_return"])
 

@@ -27,7 +27,8 @@ import numpy as np
 
 from services import paths
 
-CACHE_VERSION = 1
+# 2: A2C with separate, separately clipped actor and critic networks and a plain-MSE critic.
+CACHE_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,12 +1,16 @@
 """`groove baseline`: train hand-designed agents (A2C or PPO) on one Grid-World level.
 
-    groove baseline --algo a2c|ppo --env gridworld:NAME --seeds N [--updates U] [--seed S] [--json FILE]
+    groove baseline --algo a2c|ppo --env gridworld:NAME --seeds N [--updates U]
+                    [--seed S | --layouts K] [--json FILE]
 
 NAME is a handcrafted level (dense, sparse, long, longer, long_dense), ``random`` or
-``random:SEED``; S places a handcrafted level's start and objects (default 0). N agent
-seeds (0 … N−1) train together in one batch for U agent updates (default: the level's
-lifetime, 2500 for the handcrafted levels). Prints one JSON object with every seed's
-final return next to the level's DP optimum and the uniform-random policy's return.
+``random:SEED``. A handcrafted level's difficulty depends on where its start and
+objects fall, so by default it is trained on K = 8 layout seeds (0 … K−1) and the
+spread over layouts is reported; ``--seed S`` picks one layout. N agent seeds
+(0 … N−1) per layout train together in one batch for U agent updates (default: the
+level's lifetime, 2500 for the handcrafted levels). Prints one JSON object: per layout
+every seed's final return next to the level's DP optimum and the uniform-random
+policy's return, and their mean and spread.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ def add_parser(sub) -> None:
     p.add_argument("--env", required=True, metavar="gridworld:NAME", help="NAME: dense|sparse|long|longer|long_dense|random|random:SEED")
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="agent seeds trained together (default 1)")
     p.add_argument("--updates", type=int, default=None, metavar="U", help="agent updates (default: the level's lifetime)")
-    p.add_argument("--seed", type=int, default=None, metavar="S", help="layout seed of a handcrafted level (default 0)")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="one layout seed of a handcrafted level")
+    p.add_argument("--layouts", type=int, default=None, metavar="K",
+                   help="layout seeds 0 … K−1 of a handcrafted level (default 8; 1 for random levels)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the result to FILE")
     p.set_defaults(run=run)
 
@@ -44,6 +50,25 @@ def _rule(algo: str):
     return {"a2c": A2C, "ppo": PPO}[algo]()
 
 
+def _layouts(name: str, args) -> list:
+    """``[(level, layout seed)]`` to train on."""
+    from groove_core.envs.levels import HANDCRAFTED_SPECS
+    from groove_core.evaluation.suites import HANDCRAFTED_LAYOUTS
+    from services.cli_levels import resolve_level
+
+    if args.layouts is not None and args.layouts <= 0:
+        raise UsageError(f"--layouts must be positive, got {args.layouts}")
+    if args.layouts is not None and args.seed is not None:
+        raise UsageError("--seed picks one layout; --layouts K takes seeds 0 … K−1: give one of them")
+    if name not in HANDCRAFTED_SPECS:
+        if args.layouts not in (None, 1):
+            raise UsageError(f"--layouts applies to handcrafted levels; {name!r} is a random level")
+        return [resolve_level(name, args.seed)]
+    if args.seed is not None:
+        return [resolve_level(name, args.seed)]
+    return [resolve_level(name, i) for i in range(args.layouts or HANDCRAFTED_LAYOUTS)]
+
+
 def run(args) -> int:
     # Every check a user can fail comes before any JAX work.
     name = _level_name(args.env)
@@ -52,46 +77,56 @@ def run(args) -> int:
     if args.updates is not None and args.updates <= 0:
         raise UsageError(f"--updates must be positive, got {args.updates}")
     out_path = check_writable("--json", args.json) if args.json else None
-    from services.cli_levels import resolve_level
-
-    level, seed = resolve_level(name, args.seed)
+    layouts = _layouts(name, args)
 
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from groove_core.agents.networks import make_agent
     from groove_core.envs.gridworld import GridWorld
+    from groove_core.envs.levels import stack_levels
     from groove_core.envs.optimal import optimal_return
     from groove_core.evaluation.train import Trainer, train_batch_chunked
     from services.progress import progress_bar
 
-    updates = int(level.lifetime) if args.updates is None else args.updates
-    # A table covering just this level's (cell, objects-present) states: the same agent
+    levels_list = [lv for lv, _ in layouts]
+    updates = int(levels_list[0].lifetime) if args.updates is None else args.updates
+    # A table covering just these levels' (cell, objects-present) states: the same agent
     # (one row per state, zero-initialised) as the padded 13×13×2⁸ table, far cheaper.
     env = GridWorld(
         "tabular",
-        table_size=int(max(level.height, level.width)),
-        table_objects=int(level.obj_valid.sum()),
+        table_size=max(int(max(lv.height, lv.width)) for lv in levels_list),
+        table_objects=max(int(lv.obj_valid.sum()) for lv in levels_list),
     )
     trainer = Trainer(env, make_agent("tabular", env), _rule(args.algo), num_updates=updates)
-    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
-    levels = jax.tree.map(lambda x: jnp.broadcast_to(x, (args.seeds,) + x.shape), level)
+    n, k = args.seeds, len(layouts)
+    keys = jnp.stack([jax.random.PRNGKey(i) for _ in range(k) for i in range(n)])
+    levels = stack_levels([lv for lv in levels_list for _ in range(n)])
     with progress_bar(updates, f"{args.algo} on {name}") as bar:
         result = train_batch_chunked(
             trainer, keys, levels, chunk=max(1, -(-updates // _CHUNKS)), on_chunk=bar.update
         )
-    returns = [float(r) for r in result.final_return]
-    report = {
-        "env": args.env,
-        "level_seed": seed,
-        "algo": args.algo,
-        "seeds": args.seeds,
-        "updates": updates,
-        "returns": returns,
-        "mean_return": sum(returns) / len(returns),
-        "optimal_return": float(jax.jit(optimal_return)(level)),
-        "random_policy_return": float(jnp.mean(result.random_return)),
-    }
+    final = np.asarray(result.final_return, np.float64).reshape(k, n)
+    rand = np.asarray(result.random_return, np.float64).reshape(k, n)
+    optimal = jax.jit(jax.vmap(optimal_return))(stack_levels(levels_list))
+    per_layout = [
+        {"level_seed": seed, "returns": final[j].tolist(), "mean_return": float(final[j].mean()),
+         "optimal_return": float(optimal[j]), "random_policy_return": float(rand[j].mean())}
+        for j, (_, seed) in enumerate(layouts)
+    ]
+    report = {"env": args.env, "algo": args.algo, "seeds": n, "updates": updates}
+    if k == 1:
+        report.update(per_layout[0])
+    else:
+        means = final.mean(axis=1)
+        report.update({
+            "layouts": per_layout,
+            "mean_return": float(means.mean()),
+            "layout_spread": {"std": float(means.std(ddof=1)), "min": float(means.min()), "max": float(means.max())},
+            "optimal_return": float(np.mean(optimal)),
+            "random_policy_return": float(rand.mean()),
+        })
     text = json.dumps(report)
     if out_path is not None:
         try:

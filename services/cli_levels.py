@@ -1,6 +1,7 @@
 """`groove levels`: look at Grid-World levels.
 
     groove levels show NAME --png FILE [--seed S]   draw a level as PNG
+    groove levels show NAME --json FILE [--seed S]  write the level's layout as JSON
     groove levels optimal NAME [--seed S]           its exact optimal return, one JSON line
 
 NAME is a handcrafted level (dense, sparse, long, longer, long_dense), ``random`` or
@@ -22,9 +23,10 @@ def add_parser(sub) -> None:
     p = sub.add_parser("levels", help="show Grid-World levels and their optimal returns")
     levels = p.add_subparsers(dest="levels_command", required=True, parser_class=type(p))
 
-    show = levels.add_parser("show", help="draw a level as a PNG picture")
+    show = levels.add_parser("show", help="draw a level as a PNG picture and/or write it as JSON")
     _level_args(show)
-    show.add_argument("--png", required=True, metavar="FILE", help="where to write the picture")
+    show.add_argument("--png", metavar="FILE", help="where to write the picture")
+    show.add_argument("--json", metavar="FILE", help="where to write the layout as JSON")
     show.set_defaults(run=run_show)
 
     opt = levels.add_parser("optimal", help="exact optimal expected return (dynamic programming)")
@@ -67,20 +69,55 @@ def resolve_level(name: str, seed: int | None):
         raise UsageError(str(e)) from None
 
 
-def run_show(args) -> int:
-    path = check_writable("--png", args.png)
-    level, seed = resolve_level(args.name, args.seed)
-    from groove_core.envs.render import render_level
+def level_json(level) -> dict:
+    """A level's layout as plain JSON: ``height``, ``width``, ``walls`` (rows of 0/1),
+    ``start`` [r, c], ``max_steps``, ``lifetime`` and ``objects`` [{``cell`` [r, c],
+    ``reward``, ``p_terminate``, ``p_respawn``}]."""
+    import numpy as np
 
-    title = (
-        f"{args.name}, seed {seed}: {int(level.height)}x{int(level.width)}, "
-        f"{int(level.obj_valid.sum())} objects, max_steps {int(level.max_steps)}"
-    )
+    from groove_core.envs.gridworld import MAX_SIZE
+
+    lv = {k: np.asarray(v) for k, v in vars(level).items()}
+    h, w = int(lv["height"]), int(lv["width"])
+    rc = lambda cell: list(divmod(int(cell), MAX_SIZE))  # noqa: E731
+    return {
+        "height": h,
+        "width": w,
+        "walls": lv["walls"].reshape(MAX_SIZE, MAX_SIZE)[:h, :w].astype(int).tolist(),
+        "start": rc(lv["start"]),
+        "max_steps": int(lv["max_steps"]),
+        "lifetime": int(lv["lifetime"]),
+        "objects": [
+            {"cell": rc(lv["obj_cell"][i]), "reward": float(lv["obj_reward"][i]),
+             "p_terminate": float(lv["obj_p_terminate"][i]), "p_respawn": float(lv["obj_p_respawn"][i])}
+            for i in np.flatnonzero(lv["obj_valid"])
+        ],
+    }
+
+
+def run_show(args) -> int:
+    if not args.png and not args.json:
+        raise UsageError("levels show: give --png FILE, --json FILE, or both")
+    png = check_writable("--png", args.png) if args.png else None
+    out = check_writable("--json", args.json) if args.json else None
+    level, seed = resolve_level(args.name, args.seed)
+    line = {"level": args.name, "seed": seed}
     try:
-        render_level(level, path, title=title)
+        if png is not None:
+            from groove_core.envs.render import render_level
+
+            title = (
+                f"{args.name}, seed {seed}: {int(level.height)}x{int(level.width)}, "
+                f"{int(level.obj_valid.sum())} objects, max_steps {int(level.max_steps)}"
+            )
+            render_level(level, png, title=title)
+            line["png"] = str(png)
+        if out is not None:
+            out.write_text(json.dumps({"level": args.name, "seed": seed, **level_json(level)}, indent=1) + "\n")
+            line["json"] = str(out)
     except OSError as e:
-        raise RuntimeFailure(f"could not write {args.png}: {e.strerror or e}") from None
-    print(json.dumps({"level": args.name, "seed": seed, "png": str(path)}))
+        raise RuntimeFailure(f"could not write {e.filename or 'the output'}: {e.strerror or e}") from None
+    print(json.dumps(line))
     return 0
 
 

@@ -402,6 +402,9 @@ def suite_result(req: SuiteRequest, outcomes: dict[str, EnvOutcome], baselines: 
     }
     if req.suite == "gridworld":
         result["fraction_below_75"] = suites.fraction_below(scores, 0.75)
+        spread = suites.layout_spread(scores)
+        if spread:
+            result["handcrafted_layouts"] = spread
     if kept.any():
         profile, ci = stats.performance_profile(matrix, PROFILE_TAUS, reps=min(reps, 500))
         result["performance_profile"] = {"taus": PROFILE_TAUS.tolist(), "profile": np.asarray(profile).tolist(),

@@ -16,6 +16,13 @@ import yaml
 from services.errors import UsageError
 
 
+# Keys that an older groove read, and what replaced them (a clear error, not "unknown").
+RENAMED = {
+    "levels.max_walls": "'levels.wall_cells': the number of wall cells drawn over the padded "
+    "max_size x max_size grid (the public code's rule; e.g. 15 over 10x10)",
+}
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -78,7 +85,10 @@ def build(cls, data: dict, prefix: str = ""):
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise UsageError(f"unknown config key {prefix + unknown[0]!r}")
+        key = prefix + unknown[0]
+        if key in RENAMED:
+            raise UsageError(f"config key {key!r} was replaced by {RENAMED[key]}")
+        raise UsageError(f"unknown config key {key!r}")
     kwargs = {name: _coerce(data[name], hints[name], prefix + name) for name in data}
     return cls(**kwargs)
 

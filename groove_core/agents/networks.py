@@ -2,8 +2,12 @@
 vector y (logits of a categorical; LPG's prediction target) and a value estimate
 (used by the hand-designed algorithms and by the meta-objective's critic).
 
-Parameters are grouped by head (``policy``, ``y``, ``value`` for tabular agents; a
-shared torso otherwise) so update rules can give each head its own learning rate.
+An agent is three separate networks, ``policy``, ``y`` and ``value`` (three tables for
+tabular agents; for MLP and CNN agents each has its own torso), as in the public code,
+where actor and critic share nothing. Update rules give each network its own optimiser
+step and gradient clip (`rules.optim`). Separate torsos cost up to 3× the forward
+passes of one shared torso; they keep one network's updates (LPG's y targets, the
+critic's regression) from moving another's features.
 """
 
 from __future__ import annotations
@@ -43,8 +47,19 @@ class TabularAgent(nn.Module):
         return AgentOutput(logits=policy[obs], y=y[obs], value=value[obs])
 
 
+class _MLPTower(nn.Module):
+    hidden: tuple[int, ...]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.out, name="head")(x)
+
+
 class MLPAgent(nn.Module):
-    """D(64)-D(64) torso with linear policy, y and value heads (MinAtar, Grid-World features)."""
+    """Three D(64)-D(64) networks with linear outputs: policy, y, value (MinAtar, Grid-World features)."""
 
     num_actions: int
     obs_ndim: int = 1  # trailing observation dims to flatten (MinAtar: 3)
@@ -54,13 +69,28 @@ class MLPAgent(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> AgentOutput:
         x = obs.reshape(obs.shape[: obs.ndim - self.obs_ndim] + (-1,)).astype(jnp.float32)
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return _heads(x, self.num_actions, self.y_dim)
+        return AgentOutput(
+            logits=_MLPTower(self.hidden, self.num_actions, name="policy")(x),
+            y=_MLPTower(self.hidden, self.y_dim, name="y")(x),
+            value=_MLPTower(self.hidden, 1, name="value")(x)[..., 0],
+        )
+
+
+class _NatureTower(nn.Module):
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Conv(32, (8, 8), strides=(4, 4), padding="VALID")(x))
+        x = nn.relu(nn.Conv(64, (4, 4), strides=(2, 2), padding="VALID")(x))
+        x = nn.relu(nn.Conv(64, (3, 3), strides=(1, 1), padding="VALID")(x))
+        x = nn.relu(nn.Dense(512)(x.reshape(x.shape[0], -1)))
+        return nn.Dense(self.out, name="head")(x)
 
 
 class NatureCNNAgent(nn.Module):
-    """C(32, 8, 4)-C(64, 4, 2)-C(64, 3, 1)-D(512), the Nature DQN torso (Atari, 84×84×4)."""
+    """Three C(32, 8, 4)-C(64, 4, 2)-C(64, 3, 1)-D(512) networks, the Nature DQN torso
+    (Atari, 84×84×4): policy, y, value."""
 
     num_actions: int
     y_dim: int = Y_DIM
@@ -69,20 +99,12 @@ class NatureCNNAgent(nn.Module):
     def __call__(self, obs: jax.Array) -> AgentOutput:
         batch = obs.shape[:-3]
         x = obs.reshape((-1,) + obs.shape[-3:]).astype(jnp.float32) / 255.0
-        x = nn.relu(nn.Conv(32, (8, 8), strides=(4, 4), padding="VALID")(x))
-        x = nn.relu(nn.Conv(64, (4, 4), strides=(2, 2), padding="VALID")(x))
-        x = nn.relu(nn.Conv(64, (3, 3), strides=(1, 1), padding="VALID")(x))
-        x = nn.relu(nn.Dense(512)(x.reshape(x.shape[0], -1)))
-        out = _heads(x, self.num_actions, self.y_dim)
+        out = AgentOutput(
+            logits=_NatureTower(self.num_actions, name="policy")(x),
+            y=_NatureTower(self.y_dim, name="y")(x),
+            value=_NatureTower(1, name="value")(x)[..., 0],
+        )
         return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), out)
-
-
-def _heads(x, num_actions, y_dim) -> AgentOutput:
-    return AgentOutput(
-        logits=nn.Dense(num_actions, name="policy")(x),
-        y=nn.Dense(y_dim, name="y")(x),
-        value=nn.Dense(1, name="value")(x)[..., 0],
-    )
 
 
 def make_agent(kind: str, env) -> nn.Module:

@@ -23,6 +23,7 @@ from ale_py import roms
 from ale_py.vector_env import AtariVectorEnv
 from gymnasium.vector import AutoresetMode
 
+from groove_core.agents import distributions
 from groove_core.rollout import Rollout
 
 STICKY_ACTION_PROB = 0.25
@@ -161,9 +162,7 @@ def train_on_atari(
         def act(agent_params, key, obs):
             key, k_act = jax.random.split(key)
             logits = agent.apply(agent_params, obs).logits  # [E, A]
-            action = jax.random.categorical(k_act, logits)
-            log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-            return key, action, log_prob
+            return (key, *distributions.sample(k_act, logits))
 
         @jax.jit
         def update(key, agent_params, opt_state, rollout, meta_params):

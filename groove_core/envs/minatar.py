@@ -6,10 +6,12 @@ top of gymnax:
 
 - the running episode return, kept in the state so ``info["episode_return"]`` reports
   the finished episode's return as every env here does;
-- sticky actions. The reference repeats the previous action with probability 0.1 (its
-  default); gymnax's port does not, so it is done here. ``sticky_action_prob=0.0``
-  gives gymnax's own dynamics. As in the reference, the previous action carries over
-  into the next episode (no-op before the first).
+- optional sticky actions. The reference package repeats the previous action with
+  probability 0.1 (its default); gymnax's port does not, and the GROOVE paper's MinAtar
+  numbers come from gymnax's ports, so the default here is none (``STICKY_ACTION_PROB``
+  0: gymnax's own dynamics, the paper's protocol). ``sticky_action_prob=0.1`` gives the
+  reference package's; the parity test runs with it. As in the reference, the previous
+  action carries over into the next episode (no-op before the first).
 
 Actions are indices into each game's *minimal* action set (Breakout: no-op, left,
 right); the reference's raw interface takes the six-action full set. ``params`` are
@@ -37,7 +39,8 @@ MINATAR_GAMES = {
     "space_invaders": "SpaceInvaders-MinAtar",
 }
 
-STICKY_ACTION_PROB = 0.1  # the reference `minatar.Environment`'s default
+STICKY_ACTION_PROB = 0.0  # the paper's protocol (gymnax's ports); 0.1 is the `minatar` package's default
+REFERENCE_STICKY_ACTION_PROB = 0.1  # the reference `minatar.Environment`'s default
 
 
 @functools.lru_cache(maxsize=None)

@@ -2,7 +2,10 @@
 are normalised, and how one (environment, seeds) piece of work is trained.
 
     gridworld  held-out random levels (`heldout.heldout_levels`, keys disjoint from any
-               training stream) + the five handcrafted levels; tabular agents, the rule
+               training stream) + the five handcrafted levels, each at
+               ``HANDCRAFTED_LAYOUTS`` layout seeds (``dense@3``: Dense with layout
+               seed 3; a plain ``dense`` is layout 0), because a handcrafted level's
+               difficulty depends on where its objects fall; tabular agents, the rule
                as meta-trained (SGD); A2C-normalised. Default budget: each level's own
                lifetime (2500 agent updates for the handcrafted five).
     minatar    asterix, breakout, freeway, space_invaders (gymnax's port, inside jit);
@@ -61,6 +64,21 @@ HELDOUT_DIST = LevelDistribution()
 HELDOUT_SEED = 0
 NUM_HELDOUT = 64
 HANDCRAFTED = tuple(HANDCRAFTED_SPECS)
+HANDCRAFTED_LAYOUTS = 8  # layout seeds per handcrafted level, by default
+
+
+def layout_name(level: str, layout: int) -> str:
+    return f"{level}@{layout}"
+
+
+def split_layout(name: str) -> tuple[str, int]:
+    """``"dense@3"`` → ``("dense", 3)``; a plain handcrafted name is layout 0."""
+    level, _, layout = name.partition("@")
+    return level, int(layout) if layout else 0
+
+
+def handcrafted_layouts(layouts: int = HANDCRAFTED_LAYOUTS) -> tuple[str, ...]:
+    return tuple(layout_name(n, i) for n in HANDCRAFTED for i in range(layouts))
 MINATAR = ("asterix", "breakout", "freeway", "space_invaders")
 # The Atari subset run when --envs is not given: the whole table is a cluster's job.
 ATARI_DEFAULT = ("breakout", "pong", "space_invaders", "ms_pacman", "seaquest")
@@ -98,7 +116,7 @@ class Suite:
     def env_names(self, num_heldout: int = NUM_HELDOUT) -> tuple[str, ...]:
         """Every environment of the suite (Atari: the 57 games)."""
         if self.name == "gridworld":
-            return tuple(heldout_name(i) for i in range(num_heldout)) + HANDCRAFTED
+            return tuple(heldout_name(i) for i in range(num_heldout)) + handcrafted_layouts()
         if self.name == "minatar":
             return MINATAR
         from groove_core.envs.atari_scores import atari57_games
@@ -114,11 +132,11 @@ class Suite:
         if not names:
             return self.default_envs(num_heldout)
         known = self.env_names(num_heldout)
-        groups = {"heldout": known[:num_heldout], "handcrafted": HANDCRAFTED} if self.name == "gridworld" else {}
+        groups = {"heldout": known[:num_heldout], "handcrafted": handcrafted_layouts()} if self.name == "gridworld" else {}
         out: list[str] = []
         for name in names:
             for n in groups.get(name, (name,)):
-                if n not in known:
+                if n not in known and not _is_layout(n) and not (self.name == "gridworld" and n in HANDCRAFTED):
                     raise ValueError(f"unknown {self.name} environment {n!r}; {self._choices(known)}")
                 if n not in out:
                     out.append(n)
@@ -126,7 +144,8 @@ class Suite:
 
     def _choices(self, known) -> str:
         if self.name == "gridworld":
-            return f"choose heldout_000 … {known[-len(HANDCRAFTED) - 1]}, {', '.join(HANDCRAFTED)}, heldout or handcrafted"
+            return (f"choose heldout_000 … {heldout_name(len(known) - len(handcrafted_layouts()) - 1)}, "
+                    f"{', '.join(HANDCRAFTED)} (or NAME@LAYOUT), heldout or handcrafted")
         if self.name == "atari":
             return "choose a snake_case game of the Atari-57 table, e.g. breakout, ms_pacman"
         return f"choose from {', '.join(known)}"
@@ -183,13 +202,38 @@ def _heldout_set(num: int):
     return jax.device_get(heldout.heldout_levels(num, HELDOUT_SEED, HELDOUT_DIST))
 
 
+def _is_layout(name: str) -> bool:
+    level, sep, layout = name.partition("@")
+    return bool(sep) and level in HANDCRAFTED and layout.isdigit() and int(layout) < 2**31
+
+
 def gridworld_level(name: str):
-    """The `Level` of a Grid-World suite name (handcrafted layouts from seed 0)."""
+    """The `Level` of a Grid-World suite name (``NAME@LAYOUT``: a handcrafted level's
+    layout seed; a plain handcrafted name is layout 0)."""
     if name.startswith("heldout_"):
         i = int(name.split("_", 1)[1])
         levels = _heldout_set(max(NUM_HELDOUT, 1 << i.bit_length()))  # level i does not depend on the set size
         return jax.tree.map(lambda a: jnp.asarray(a[i]), levels)
-    return handcrafted_level(name, 0)
+    return handcrafted_level(*split_layout(name))
+
+
+def layout_spread(scores: dict) -> dict:
+    """Per handcrafted level, the spread of its mean score over layouts: ``{level:
+    {"layouts", "mean", "std", "min", "max"}}`` from ``{env name: scores [seeds]}``."""
+    by_level: dict[str, list[float]] = {}
+    for name, s in scores.items():
+        level, _ = split_layout(name)
+        if level in HANDCRAFTED:
+            by_level.setdefault(level, []).append(float(np.nanmean(s)) if np.isfinite(s).any() else float("nan"))
+    out = {}
+    for level, means in by_level.items():
+        m = np.asarray(means, np.float64)
+        ok = m[np.isfinite(m)]
+        out[level] = {"layouts": len(means), "mean": float(ok.mean()) if ok.size else float("nan"),
+                      "std": float(ok.std(ddof=1)) if ok.size > 1 else float("nan"),
+                      "min": float(ok.min()) if ok.size else float("nan"),
+                      "max": float(ok.max()) if ok.size else float("nan")}
+    return out
 
 
 def gridworld_env(name: str) -> GridWorld:

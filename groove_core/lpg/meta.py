@@ -37,7 +37,8 @@ import optax
 from flax import struct
 
 from groove_core.rollout import Rollout, collect, gae, reset_envs
-from groove_core.lpg.rule import clip_by_global_norm
+from groove_core.agents.distributions import entropy, log_prob, normalise
+from groove_core.rules.optim import clip_by_global_norm
 
 
 @struct.dataclass
@@ -123,11 +124,6 @@ def _episodes(rollout: Rollout):
     return jnp.sum(rollout.episode_returns * done), jnp.sum(done)
 
 
-def _entropy(logits):
-    log_p = jax.nn.log_softmax(logits, axis=-1)
-    return -jnp.sum(jnp.exp(log_p) * log_p, axis=-1)
-
-
 def lifetime_meta_loss(eta, agent_state: AgentState, level, key, env, agent, rule, cfg: MetaConfig):
     """``(loss, (new_agent_state, metrics))`` of one lifetime's meta-step; loss = −J(η).
 
@@ -172,12 +168,10 @@ def lifetime_meta_loss(eta, agent_state: AgentState, level, key, env, agent, rul
     adv, _ = gae(rollout.rewards, values, rollout.dones, cfg.gamma, cfg.gae_lambda)  # [T, E]
     norm_adv = adv
     if cfg.normalize_advantages:
-        norm_adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
-    log_pi = jax.nn.log_softmax(out.logits[:-1])
-    log_pi_a = jnp.take_along_axis(log_pi, rollout.actions[..., None], -1)[..., 0]
-    pg = jnp.mean(log_pi_a * jax.lax.stop_gradient(norm_adv))
-    policy_entropy = jnp.mean(_entropy(out.logits[:-1]))
-    y_entropy = jnp.mean(_entropy(out.y[:-1]))
+        norm_adv = normalise(adv)
+    pg = jnp.mean(log_prob(out.logits[:-1], rollout.actions) * jax.lax.stop_gradient(norm_adv))
+    policy_entropy = jnp.mean(entropy(out.logits[:-1]))
+    y_entropy = jnp.mean(entropy(out.y[:-1]))
     pi_hat_l2 = jnp.mean(inner["pi_hat_l2"])
     y_hat_l2 = jnp.mean(inner["y_hat_l2"])
     objective = (

@@ -19,37 +19,12 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import optax
 
+from groove_core.agents.distributions import log_prob
 from groove_core.agents.networks import Y_DIM
 from groove_core.lpg.network import LPGInputs, LPGNetwork
 from groove_core.rollout import Rollout
-
-# Keeps the gradient of a global norm finite at an all-zero gradient (sqrt'(0) = ∞
-# would turn the meta-gradient into NaN even where clipping is inactive).
-_NORM_FLOOR = 1e-30
-
-
-def head_labels(params):
-    """``"policy" | "y" | "value"`` per leaf: a tabular table or an agent head is named
-    by its top-level module; anything else (a shared torso) trains with the policy."""
-
-    def label(path, _):
-        names = [getattr(k, "key", None) for k in path]
-        top = names[1] if len(names) > 1 and names[0] == "params" else names[0]
-        return top if top in ("y", "value") else "policy"
-
-    return jax.tree_util.tree_map_with_path(label, params)
-
-
-def clip_by_global_norm(grads, max_norm: float | None):
-    """``(clipped grads, pre-clip norm)``, with a finite derivative everywhere."""
-    sq = sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads))
-    norm = jnp.sqrt(jnp.maximum(sq, _NORM_FLOOR))
-    if max_norm is None:
-        return grads, norm
-    scale = jnp.minimum(1.0, max_norm / norm)
-    return jax.tree.map(lambda g: g * scale.astype(g.dtype), grads), norm
+from groove_core.rules.optim import HeadOptimizer, apply_update
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,9 +38,9 @@ class LPGRule:
     embed_width: int = 16
     # The agent update.
     alpha_y: float = 0.5
-    policy_lr: float = 40.0  # policy head (and any shared torso)
-    y_lr: float = 4.0  # y head: the public code's "bootstrap head" rate
-    clip: float | None = 0.5  # global grad-norm clip before the step; None: no clipping
+    policy_lr: float = 40.0  # the policy network
+    y_lr: float = 4.0  # the y network: the public code's "bootstrap head" rate
+    clip: float | None = 0.5  # each network's own global grad-norm clip; None: no clipping
     gamma: float = 0.99  # the γ input of the LPG network
     # "sgd" for tabular agents (the paper); "adam" for deep agents (MinAtar, Atari).
     # Adam keeps eps_root > 0 so its sqrt stays differentiable at zero second moments.
@@ -76,30 +51,20 @@ class LPGRule:
     def network(self) -> LPGNetwork:
         return LPGNetwork(hidden=self.hidden, cell=self.cell, y_dim=self.y_dim, embed_width=self.embed_width)
 
-    def _head_tx(self, lr: float) -> optax.GradientTransformation:
-        if self.optimizer == "sgd":
-            return optax.sgd(lr)
-        if self.optimizer == "adam":
-            return optax.adam(lr, eps_root=1e-8)
-        raise ValueError(f"unknown LPG agent optimizer {self.optimizer!r}; choose sgd or adam")
-
-    def _tx(self, agent_params) -> optax.GradientTransformation:
-        return optax.multi_transform(
-            {
-                "policy": self._head_tx(self.policy_lr),
-                "y": self._head_tx(self.y_lr),
-                "value": optax.set_to_zero(),
-            },
-            head_labels(agent_params),
-        )
+    @property
+    def opt(self) -> HeadOptimizer:
+        """The shared optimiser step: policy and y networks, each clipped by its own norm;
+        the value network is the meta-objective critic's, never the rule's."""
+        # Adam keeps eps_root > 0 so its sqrt stays differentiable for the meta-gradient.
+        return HeadOptimizer(self.optimizer, policy_lr=self.policy_lr, value_lr=0.0, y_lr=self.y_lr,
+                             max_grad_norm=self.clip, eps_root=1e-8)
 
     def init(self, agent_params):
-        return self._tx(agent_params).init(agent_params)
+        return self.opt.init(agent_params)
 
     def lpg_inputs(self, agent_out, rollout: Rollout) -> LPGInputs:
         """The network's view of a rollout under the agent outputs ``agent_out`` ([T+1, E])."""
-        log_pi = jax.nn.log_softmax(agent_out.logits[:-1])  # [T, E, A]
-        log_pi_a = jnp.take_along_axis(log_pi, rollout.actions[..., None], -1)[..., 0]
+        log_pi_a = log_prob(agent_out.logits[:-1], rollout.actions)  # [T, E]
         y = jax.nn.softmax(agent_out.y, axis=-1)  # [T+1, E, n]
         return LPGInputs(
             rewards=rollout.rewards,
@@ -110,33 +75,24 @@ class LPGRule:
             y_tp1=y[1:],
         )
 
-    def update(self, key, agent, agent_params, opt_state, rollout: Rollout, meta_params):
-        """One update of θ from ``rollout``: ``(agent_params, opt_state, metrics)``.
-
-        Metrics are differentiable in η: ``pi_hat_l2`` = mean π̂² and ``y_hat_l2`` =
-        mean ‖ŷ‖² are the meta-objective's β2/β3 regularisers.
-        """
-        del key  # the rule is deterministic
+    def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params):
+        """π̂ and log ŷ from the rollout under the pre-update θ: constants to ∇θ (the
+        loss closes over them), differentiable in η."""
         inputs = self.lpg_inputs(agent.apply(agent_params, rollout.obs), rollout)
         if not self.meta_grad_through_inputs:
             inputs = jax.lax.stop_gradient(inputs)
         pi_hat, y_hat_logits = self.network.apply(meta_params, inputs, method="logits")
-        log_y_hat = jax.nn.log_softmax(y_hat_logits, axis=-1)  # [T, E, n]
+        return pi_hat, jax.nn.log_softmax(y_hat_logits, axis=-1)  # [T, E], [T, E, n]
 
-        def _loss(params):
-            # π̂, ŷ are closed over: constants to ∇θ, whatever θ they were computed from.
-            out = agent.apply(params, rollout.obs[:-1])
-            log_pi = jax.nn.log_softmax(out.logits)
-            log_pi_a = jnp.take_along_axis(log_pi, rollout.actions[..., None], -1)[..., 0]
-            log_y = jax.nn.log_softmax(out.y, axis=-1)
-            kl = jnp.sum(jnp.exp(log_y) * (log_y - log_y_hat), axis=-1)  # KL(y_θ ‖ ŷ) [T, E]
-            pg = -jnp.mean(log_pi_a * pi_hat)
-            return pg + self.alpha_y * jnp.mean(kl), (pg, jnp.mean(kl))
-
-        grads, (pg, kl) = jax.grad(_loss, has_aux=True)(agent_params)
-        grads, grad_norm = clip_by_global_norm(grads, self.clip)
-        updates, opt_state = self._tx(agent_params).update(grads, opt_state, agent_params)
-        params = optax.apply_updates(agent_params, updates)
+    def loss(self, agent_params, agent, rollout: Rollout, context):
+        """L(θ) = −mean[log π_θ(a|s)·π̂] + α_y mean[KL(y_θ ‖ ŷ)], and the metrics; the
+        β2/β3 regularisers ``pi_hat_l2`` = mean π̂², ``y_hat_l2`` = mean ‖ŷ‖² are
+        differentiable in η."""
+        pi_hat, log_y_hat = context
+        out = agent.apply(agent_params, rollout.obs[:-1])
+        log_y = jax.nn.log_softmax(out.y, axis=-1)
+        kl = jnp.mean(jnp.sum(jnp.exp(log_y) * (log_y - log_y_hat), axis=-1))  # KL(y_θ ‖ ŷ)
+        pg = -jnp.mean(log_prob(out.logits, rollout.actions) * pi_hat)
         y_hat = jnp.exp(log_y_hat)
         metrics = {
             "pi_hat_l2": jnp.mean(jnp.square(pi_hat)),
@@ -145,6 +101,10 @@ class LPGRule:
             "pi_hat_std": jnp.std(pi_hat),
             "kl_y": kl,
             "pg_loss": pg,
-            "grad_norm": grad_norm,
         }
-        return params, opt_state, metrics
+        return pg + self.alpha_y * kl, metrics
+
+    def update(self, key, agent, agent_params, opt_state, rollout: Rollout, meta_params):
+        """One update of θ from ``rollout``: ``(agent_params, opt_state, metrics)``;
+        differentiable in η (``meta_params``)."""
+        return apply_update(self, key, agent, agent_params, opt_state, rollout, meta_params)

@@ -4,7 +4,8 @@ One agent update consumes one rollout (T × E transitions, 20 × 64 in the paper
 GAE(γ, λ) advantages and λ-return targets are computed once with the values before the
 update, then ``num_epochs`` passes each shuffle the T·E transitions (the rule's ``key``)
 into ``num_minibatches`` minibatches, one optimiser step each. Advantages are normalised
-per minibatch. The per-head optimiser is the same as A2C's (`HeadOptimizer`).
+per minibatch. Each minibatch takes the optimiser step every rule shares
+(`HeadOptimizer.step`: actor and critic each clipped by its own norm).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from groove_core.rollout import Rollout, gae
-from groove_core.rules.a2c import action_log_prob, entropy, normalise
+from groove_core.agents.distributions import entropy, log_prob, normalise
 from groove_core.rules.optim import HeadOptimizer
 
 
@@ -27,26 +28,27 @@ class PPO:
     gamma: float = 0.99
     gae_lambda: float = 0.95
     entropy_coef: float = 0.01
-    value_coef: float = 0.5
+    value_coef: float = 1.0  # the critic's plain MSE, as A2C's (one full-batch epoch of PPO is an A2C step)
     normalise_advantages: bool = True
     # 16 optimiser steps per rollout instead of A2C's one, so smaller tabular steps: with
-    # actor/critic 10/1, 500 updates reached about A2C's 2500-update returns on all five
-    # handcrafted levels; with A2C's 40/4, Long Dense stalled at 22 (A2C 40, optimum 43).
-    opt: HeadOptimizer = HeadOptimizer(policy_lr=10.0, value_lr=1.0)
+    # actor/critic 10/1 (on a ¼ MSE then, so 0.25 on the plain MSE now), 500 updates
+    # reached about A2C's 2500-update returns on all five handcrafted levels; with A2C's
+    # 40/4, Long Dense stalled at 22 (A2C 40, optimum 43).
+    opt: HeadOptimizer = HeadOptimizer(policy_lr=10.0, value_lr=0.25)
 
     def init(self, agent_params):
-        return self.opt.build().init(agent_params)
+        return self.opt.init(agent_params)
 
     def loss(self, agent_params, agent, batch):
         obs, actions, old_log_probs, adv, targets = batch  # each [N, ...]
         out = agent.apply(agent_params, obs)
         if self.normalise_advantages:
             adv = normalise(adv)
-        log_probs = action_log_prob(out.logits, actions)
+        log_probs = log_prob(out.logits, actions)
         ratio = jnp.exp(log_probs - old_log_probs)
         clipped = jnp.clip(ratio, 1.0 - self.clip_eps, 1.0 + self.clip_eps)
         pg_loss = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
-        value_loss = 0.5 * jnp.mean(jnp.square(targets - out.value))
+        value_loss = jnp.mean(jnp.square(targets - out.value))
         ent = jnp.mean(entropy(out.logits))
         total = pg_loss + self.value_coef * value_loss - self.entropy_coef * ent
         clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > self.clip_eps).astype(jnp.float32))
@@ -62,14 +64,13 @@ class PPO:
         adv, targets = gae(rollout.rewards, values, rollout.dones, self.gamma, self.gae_lambda)
         flat = lambda x: x.reshape((n,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T·E, ...]
         data = tuple(map(flat, (rollout.obs[:-1], rollout.actions, rollout.log_probs, adv, targets)))
-        optimizer = self.opt.build()
         grad_fn = jax.grad(self.loss, has_aux=True)
 
         def _minibatch_step(carry, batch):
             params, opt_state = carry
             grads, metrics = grad_fn(params, agent, batch)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            return (jax.tree.map(jnp.add, params, updates), opt_state), metrics
+            params, opt_state, _ = self.opt.step(grads, opt_state, params)
+            return (params, opt_state), metrics
 
         def _update_epoch(carry, k):
             order = jax.random.permutation(k, n)

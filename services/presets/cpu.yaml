@@ -15,7 +15,7 @@ lpg:
   cell: lstm
 levels:
   max_size: 6
-  max_walls: 6
+  wall_cells: 7   # over the padded 6×6 grid: the public code's `small` mode
   max_objects: 3
   max_steps_range: [20, 100]
   lifetime_range: [50, 150]   # agent updates

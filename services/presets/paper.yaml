@@ -19,7 +19,7 @@ lpg:
 levels:
   min_size: 4
   max_size: 10
-  max_walls: 15
+  wall_cells: 15  # over the padded 10×10 grid, as the public code
   min_objects: 1
   max_objects: 5
   max_steps_range: [20, 750]

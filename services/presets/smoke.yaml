@@ -12,7 +12,7 @@ lpg:
 levels:
   min_size: 4
   max_size: 5
-  max_walls: 4
+  wall_cells: 4   # over the padded 5×5 grid
   max_steps_range: [10, 50]
   lifetime_range: [4, 10]   # agent updates: a full lifetime ends within 2-5 meta-steps
 curriculum:

@@ -1,4 +1,5 @@
-"""A2C: shapes and finiteness, the per-head optimiser (groups, step sizes, global clip),
+"""A2C: shapes and finiteness, the per-network optimiser (groups, step sizes, each
+network's own clip), the direction of the update on a bandit,
 learning on a small level, and (slow) the paper's 2500-update lifetime on the five
 handcrafted levels against the uniform-random policy and the DP optimum."""
 
@@ -48,10 +49,11 @@ def test_param_groups_name_the_heads():
     assert param_groups(tab) == {"params": {"policy": "policy", "y": "y", "value": "value"}}
     mlp = make_agent("mlp", FEAT).init(jax.random.PRNGKey(0), jnp.zeros((1,) + FEAT.observation_shape))
     groups = param_groups(mlp)["params"]
-    assert groups["policy"] == {"kernel": "policy", "bias": "policy"}
-    assert groups["value"] == {"kernel": "value", "bias": "value"}
-    assert groups["y"] == {"kernel": "y", "bias": "y"}
-    assert groups["Dense_0"] == {"kernel": "torso", "bias": "torso"}
+    # Three separate networks, each with its own torso: every leaf is named by its network.
+    assert set(groups) == {"policy", "y", "value"}
+    for name in groups:
+        assert set(jax.tree.leaves(groups[name])) == {name}
+        assert set(groups[name]) == {"Dense_0", "Dense_1", "head"}
 
 
 def test_update_keeps_shapes_and_is_finite(tabular_setup):
@@ -63,7 +65,7 @@ def test_update_keeps_shapes_and_is_finite(tabular_setup):
     assert jax.tree.structure(new) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)):
         assert a.shape == b.shape and a.dtype == b.dtype and bool(jnp.all(jnp.isfinite(a)))
-    assert set(metrics) == {"loss", "pg_loss", "value_loss", "entropy"}
+    assert set(metrics) == {"loss", "pg_loss", "value_loss", "entropy", "grad_norm_policy", "grad_norm_y", "grad_norm_value"}
     assert all(m.shape == () and bool(jnp.isfinite(m)) for m in metrics.values())
     # A2C trains the actor and the critic, never LPG's y head.
     assert not np.allclose(new["params"]["policy"], params["params"]["policy"])
@@ -71,17 +73,62 @@ def test_update_keeps_shapes_and_is_finite(tabular_setup):
     np.testing.assert_array_equal(new["params"]["y"], params["params"]["y"])
 
 
-def test_heads_step_by_their_own_rates_after_global_clipping(tabular_setup):
+def test_networks_step_by_their_own_rates_after_their_own_clipping(tabular_setup):
     agent, _, params, rollout = tabular_setup
     grads, _ = jax.grad(A2C().loss, has_aux=True)(params, agent, rollout)
-    g_norm = float(optax.tree.norm(grads))
-    for max_norm in (None, g_norm / 3):
+    norms = {h: float(optax.tree.norm(grads["params"][h])) for h in ("policy", "value")}
+    assert norms["policy"] > 0 and norms["value"] > 0
+    for max_norm in (None, min(norms.values()) / 3, 1e9):
         rule = A2C(opt=HeadOptimizer(policy_lr=40.0, value_lr=4.0, max_grad_norm=max_norm))
-        new, _, _ = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
-        scale = 1.0 if max_norm is None else max_norm / g_norm
+        new, _, metrics = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
         for head, lr in (("policy", 40.0), ("value", 4.0)):
+            # Each network clipped by its own norm, not by the norm of all together.
+            scale = 1.0 if max_norm is None else min(1.0, max_norm / norms[head])
             step = new["params"][head] - params["params"][head]
             np.testing.assert_allclose(step, -lr * scale * grads["params"][head], rtol=1e-4, atol=1e-7)
+            assert float(metrics[f"grad_norm_{head}"]) == pytest.approx(norms[head], rel=1e-5)
+
+
+def test_critic_loss_is_the_plain_mse_to_the_lambda_returns(tabular_setup):
+    agent, _, params, rollout = tabular_setup
+    from groove_core.rollout import gae
+
+    out = agent.apply(params, rollout.obs)
+    _, targets = gae(rollout.rewards, out.value, rollout.dones, 0.99, 0.95)
+    _, metrics = A2C().loss(params, agent, rollout)
+    assert float(metrics["value_loss"]) == pytest.approx(float(jnp.mean(jnp.square(targets - out.value[:-1]))), rel=1e-6)
+
+
+def bandit_rollout(agent, params, key, num_envs=64):
+    """A one-state bandit over the agent's 5 actions (action 1 pays 1, the rest 0), one
+    step per episode."""
+    from groove_core.rollout import Rollout
+
+    obs = jnp.zeros((2, num_envs), jnp.int32)
+    logits = agent.apply(params, obs[0]).logits
+    actions = jax.random.categorical(key, logits)[None]
+    rewards = (actions == 1).astype(jnp.float32)
+    from groove_core.agents.distributions import log_prob
+
+    return Rollout(obs=obs, actions=actions, rewards=rewards, dones=jnp.ones_like(rewards, bool),
+                   log_probs=log_prob(logits, actions[0])[None], episode_returns=rewards)
+
+
+def bandit_return(rule, updates=10):
+    """P(action 1) of a tabular agent after ``updates`` A2C/PPO updates on the bandit."""
+    agent = make_agent("tabular", TAB)
+    params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
+    opt_state = rule.init(params)
+    for i in range(updates):
+        rollout = bandit_rollout(agent, params, jax.random.PRNGKey(i))
+        params, opt_state, _ = rule.update(jax.random.PRNGKey(100 + i), agent, params, opt_state, rollout)
+    return float(jax.nn.softmax(agent.apply(params, jnp.zeros((1,), jnp.int32)).logits)[0, 1])
+
+
+def test_a2c_update_raises_the_return_of_a_bandit():
+    """Fails if the update's sign is flipped: the paying arm's probability must rise from 0.2."""
+    assert bandit_return(A2C(opt=HeadOptimizer(policy_lr=1.0, value_lr=1.0))) > 0.8
+    assert bandit_return(A2C(opt=HeadOptimizer(policy_lr=-1.0, value_lr=1.0))) < 0.1  # the check can fail
 
 
 def test_policy_gradient_raises_the_probability_of_advantageous_actions(tabular_setup):
@@ -100,7 +147,7 @@ def test_policy_gradient_raises_the_probability_of_advantageous_actions(tabular_
     assert float(jnp.sum(norm_adv * logp(new))) > float(jnp.sum(norm_adv * logp(params)))
 
 
-def test_mlp_agent_with_adam_updates_torso_and_heads():
+def test_mlp_agent_with_adam_updates_its_actor_and_critic_networks():
     agent = make_agent("mlp", FEAT)
     level = handcrafted_level("sparse")
     params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,) + FEAT.observation_shape))
@@ -108,9 +155,11 @@ def test_mlp_agent_with_adam_updates_torso_and_heads():
     rule = A2C(opt=HeadOptimizer("adam", policy_lr=5e-4, value_lr=5e-4))
     new, _, metrics = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
     assert all(bool(jnp.isfinite(m)) for m in metrics.values())
-    for name in ("Dense_0", "policy", "value"):
-        assert not np.allclose(new["params"][name]["kernel"], params["params"][name]["kernel"]), name
-    np.testing.assert_array_equal(new["params"]["y"]["kernel"], params["params"]["y"]["kernel"])
+    for name in ("policy", "value"):
+        for layer in ("Dense_0", "head"):
+            assert not np.allclose(new["params"][name][layer]["kernel"], params["params"][name][layer]["kernel"]), name
+    for a, b in zip(jax.tree.leaves(new["params"]["y"]), jax.tree.leaves(params["params"]["y"])):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_unknown_optimizer_is_refused():

@@ -303,7 +303,7 @@ def test_random_levels_respect_ranges(random_levels):
     assert np.all((lv.height >= d.min_size) & (lv.height <= d.max_size))
     n_obj = lv.obj_valid.sum(-1)
     assert np.all((n_obj >= d.min_objects) & (n_obj <= d.max_objects))
-    assert np.all(lv.walls.sum(-1) <= d.max_walls)
+    assert np.all(lv.walls.sum(-1) <= d.wall_cells)
     v = lv.obj_valid
     assert np.all(np.abs(lv.obj_reward[v]) <= 1.0) and np.all(lv.obj_reward[:, 0] >= 0.0)
     lo, hi = d.p_terminate_range
@@ -323,12 +323,86 @@ def test_random_levels_respect_ranges(random_levels):
 
 
 def test_small_grids_keep_room_for_start_and_objects():
-    d = LevelDistribution(min_size=2, max_size=2, max_walls=15, min_objects=3, max_objects=3)
+    d = LevelDistribution(min_size=2, max_size=2, wall_cells=0, min_objects=3, max_objects=3)
     d.validate()
     lv = jax.vmap(lambda k: sample_level(k, d))(jax.random.split(jax.random.PRNGKey(1), 50))
     assert np.all(np.asarray(lv.walls.sum(-1)) == 0)
     cells = np.concatenate([np.asarray(lv.start)[:, None], np.asarray(lv.obj_cell)[:, :3]], axis=1)
     assert all(len(set(row)) == 4 for row in cells.tolist())
+
+
+def test_wall_density_does_not_depend_on_size(random_levels):
+    """15 wall cells over the padded 10×10 grid: a g×g level holds about 15·g²/100 walls
+    (the public code's rule); the old rule drew a count independent of size (≈ 7 at 4×4
+    and at 10×10)."""
+    lv, _ = random_levels
+    walls, size = lv.walls.sum(-1), lv.height
+    for g in (4, 7, 10):
+        expect = 15 * g * g / 100
+        assert abs(walls[size == g].mean() - expect) < 0.15 * expect + 0.3, (g, walls[size == g].mean())
+    assert np.all(walls[size == 10] == 15)
+
+
+def _reachable_by_bfs(level) -> set:
+    h, w = int(level.height), int(level.width)
+    walls = np.asarray(level.walls).reshape(MAX_SIZE, MAX_SIZE)
+    start = divmod(int(level.start), MAX_SIZE)
+    seen, todo = {start}, [start]
+    while todo:
+        r, c = todo.pop()
+        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            q = (r + dr, c + dc)
+            if 0 <= q[0] < h and 0 <= q[1] < w and not walls[q] and q not in seen:
+                seen.add(q)
+                todo.append(q)
+    return {r * MAX_SIZE + c for r, c in seen}
+
+
+def test_every_object_is_reachable_from_the_start():
+    """On 10,000 random levels every valid object sits on a free cell that the start
+    reaches (checked against a plain BFS on the first 300), and start and objects are
+    distinct."""
+    from groove_core.envs.levels import reachable
+
+    n = 10_000
+    lv = jax.device_get(jax.jit(jax.vmap(sample_level))(jax.random.split(jax.random.PRNGKey(5), n)))
+    region = np.asarray(jax.jit(jax.vmap(reachable))(lv.walls, lv.start, lv.height, lv.width))
+    valid = np.asarray(lv.obj_valid)
+    cells = np.asarray(lv.obj_cell)
+    assert np.all(region[np.arange(n)[:, None].repeat(MAX_OBJECTS, 1)[valid], cells[valid]])
+    assert np.all(~np.asarray(lv.walls)[np.arange(n), lv.start])
+    for i in range(300):
+        level = jax.tree.map(lambda a: a[i], lv)
+        bfs = _reachable_by_bfs(level)
+        assert set(np.flatnonzero(region[i]).tolist()) == bfs
+        assert set(cells[i][valid[i]].tolist()) <= bfs - {int(level.start)}
+        assert len(set(cells[i][valid[i]].tolist())) == valid[i].sum()
+    # Walls do cut levels: some levels have cells the start cannot reach.
+    rows, cols = np.arange(MAX_CELLS) // MAX_SIZE, np.arange(MAX_CELLS) % MAX_SIZE
+    inside = (rows[None] < lv.height[:, None]) & (cols[None] < lv.width[:, None]) & ~np.asarray(lv.walls)
+    assert (inside & ~region).any(axis=1).mean() > 0.01
+
+
+def test_handcrafted_walls_are_the_public_codes():
+    from groove_core.envs.levels import handcrafted_level
+
+    def grid(name):
+        lv = handcrafted_level(name, 0)
+        return np.asarray(lv.walls).reshape(MAX_SIZE, MAX_SIZE)[: int(lv.height), : int(lv.width)]
+
+    longer = grid("longer")
+    assert longer.shape == (9, 9)
+    assert {tuple(x) for x in np.argwhere(longer)} == {(r, 4) for r in range(9) if r not in (1, 7)}
+    ld = grid("long_dense")
+    want = {(r, 5) for r in range(11) if r not in (0, 7)} | {(4, c) for c in range(11) if c not in (2, 8)}
+    assert {tuple(x) for x in np.argwhere(ld)} == want and ld[4, 5]
+    for name in ("dense", "sparse", "long"):
+        assert not grid(name).any()
+    for seed in range(8):  # start and objects never on a wall, and reachable
+        for name in ("longer", "long_dense"):
+            lv = handcrafted_level(name, seed)
+            cells = np.asarray(lv.obj_cell)[np.asarray(lv.obj_valid)]
+            assert set(cells.tolist()) <= _reachable_by_bfs(lv) - {int(lv.start)}
 
 
 @pytest.mark.parametrize(
@@ -338,7 +412,8 @@ def test_small_grids_keep_room_for_start_and_objects():
         dict(max_size=14),
         dict(min_objects=0),
         dict(max_objects=9),
-        dict(max_walls=-1),
+        dict(wall_cells=-1),
+        dict(wall_cells=101),
         dict(min_size=2, max_objects=4),
         dict(p_terminate_range=(0.0, 1.0)),
         dict(p_respawn_range=(0.2, 0.1)),
@@ -360,7 +435,7 @@ def test_handcrafted_levels_match_their_specs(name):
     lv = jax.tree.map(np.asarray, handcrafted_level(name, 0))
     n = len(objects)
     assert lv.height == size and lv.width == size and lv.max_steps == max_steps
-    assert lv.lifetime == HANDCRAFTED_LIFETIME and not lv.walls.any()
+    assert lv.lifetime == HANDCRAFTED_LIFETIME and lv.walls.any() == (name in ("longer", "long_dense"))
     assert lv.obj_valid.sum() == n
     np.testing.assert_allclose(lv.obj_reward[:n], [o[0] for o in objects])
     np.testing.assert_allclose(lv.obj_p_terminate[:n], [o[1] for o in objects])

@@ -187,7 +187,7 @@ def test_rule_update_finite_and_moves_only_policy_and_y(rule_setup):
         assert changed[visited].all(), head
         # A table row the rollout never saw is untouched.
         assert changed.sum() == len(visited), head
-    assert 0.0 < float(metrics["grad_norm"])
+    assert 0.0 < float(metrics["grad_norm_policy"]) and 0.0 < float(metrics["grad_norm_y"])
 
 
 def test_rule_pi_hat_sign_moves_log_prob_of_taken_actions(rule_setup):
@@ -241,12 +241,15 @@ def test_rule_update_is_differentiable_in_eta(rule_setup):
 def test_rule_clip_bounds_the_step(rule_setup):
     agent, rule, params, rollout, eta, update = rule_setup
     new, _, metrics = update(_constant_eta(eta, 50.0, jnp.zeros(N)))
-    step = jax.tree.map(lambda a, b: a - b, new, params)
-    # SGD, policy lr 40 and y lr 4 after a global-norm clip of 0.5: ‖Δ‖ ≤ 40 · 0.5.
-    norm = float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(step))))
-    assert float(metrics["grad_norm"]) > rule.clip
-    assert norm <= rule.policy_lr * rule.clip * (1 + 1e-5)
-    assert norm > rule.y_lr * rule.clip
+    step = jax.tree.map(lambda a, b: a - b, new, params)["params"]
+    # SGD after each network's own clip of 0.5: ‖Δ_policy‖ ≤ 40 · 0.5 and ‖Δ_y‖ ≤ 4 · 0.5,
+    # each at its bound where its own gradient is larger than the clip.
+    norm = lambda t: float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(t))))  # noqa: E731
+    for head, lr in (("policy", rule.policy_lr), ("y", rule.y_lr)):
+        if float(metrics[f"grad_norm_{head}"]) > rule.clip:
+            assert norm(step[head]) == pytest.approx(lr * rule.clip, rel=1e-4), head
+        assert norm(step[head]) <= lr * rule.clip * (1 + 1e-5)
+    assert float(metrics["grad_norm_policy"]) > rule.clip
 
 
 def test_unknown_cell_and_optimizer_are_rejected():

@@ -18,7 +18,7 @@ from groove_core.lpg.rule import LPGRule
 # A 3×3, one-object level space keeps the tables at 18 rows.
 ENV = GridWorld(table_size=3, table_objects=1)
 AGENT = make_agent("tabular", ENV)
-TINY_DIST = LevelDistribution(min_size=3, max_size=3, max_walls=2, max_objects=1, max_steps_range=(3, 8))
+TINY_DIST = LevelDistribution(min_size=3, max_size=3, wall_cells=2, max_objects=1, max_steps_range=(3, 8))
 NUM_LIFETIMES = 4
 
 

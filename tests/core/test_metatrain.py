@@ -15,7 +15,7 @@ TINY = MetaTrainConfig(
     num_lifetimes=4,
     meta=MetaConfig(num_envs=4, num_inner_updates=2, rollout_len=6),
     lpg=LPGRule(hidden=8),
-    levels=LevelDistribution(max_size=4, max_walls=2, max_objects=2, max_steps_range=(8, 16), lifetime_range=(4, 8)),
+    levels=LevelDistribution(max_size=4, wall_cells=2, max_objects=2, max_steps_range=(8, 16), lifetime_range=(4, 8)),
     curriculum=CurriculumConfig(capacity=8),
     eval_episodes=4,
 )
@@ -91,12 +91,49 @@ def test_antagonist_is_cached_for_every_level_in_flight(run):
         assert (np.asarray(count) > 0).all()
 
 
-def test_regret_is_antagonist_minus_agent(run):
-    _, logs = run
+def test_regret_is_each_levels_cached_antagonist_minus_its_agent(trainer, run):
+    """Level by level: the score the curriculum phase gives an ended lifetime is the
+    cached antagonist return of *its* level id minus *its* final return, and that score
+    is what the buffer stores for the id; unreported rows (shortened first generations)
+    are not stored."""
+    states, logs = run
     assert any(m.get("lifetime/reported") for m in logs)
-    for m in logs:
-        if m.get("lifetime/reported"):
-            assert m["lifetime/score"] == pytest.approx(m["lifetime/a2c_return"] - m["lifetime/return"], abs=1e-5)
+    checked = 0
+    for state in states[:-1]:
+        key, k_learn, k_curriculum, _ = trainer.step_keys(state.key)
+        *_, ended, _ = trainer.learner.step(state.eta, state.lifetimes, k_learn)
+        if ended is None:
+            continue
+        buffer, _, outcome = trainer.curriculum.phase(state.buffer, state.cache, ended, k_curriculum)
+        mean, count = trainer.curriculum.cache_lookup(state.cache, np.asarray(ended.level_ids))
+        for j in np.flatnonzero(np.asarray(ended.report)):
+            assert count[j] > 0
+            want = mean[j] - float(ended.final_return[j])
+            assert float(outcome["score"][j]) == pytest.approx(want, abs=1e-6)
+            slot = np.flatnonzero(np.asarray(buffer.ids) == int(ended.level_ids[j]))
+            if slot.size:  # stored (or its contents already were, under another id)
+                assert float(buffer.scores[slot[0]]) == pytest.approx(want, abs=1e-6)
+            checked += 1
+        for j in np.flatnonzero(np.asarray(ended.valid) & ~np.asarray(ended.report)):
+            assert int(ended.level_ids[j]) not in set(np.asarray(buffer.ids)[np.asarray(buffer.filled)].tolist()) - set(
+                np.asarray(state.buffer.ids)[np.asarray(state.buffer.filled)].tolist())
+    assert checked > 0
+
+
+def test_every_level_the_buffer_receives_was_scored_at_equal_budgets(trainer, run):
+    """A staggered first generation (``full`` False) is shorter than its level's lifetime:
+    it gives η its meta-gradient but is never reported. Every stored level's id was
+    reported by a full-length lifetime."""
+    states, logs = run
+    full_ids = set()
+    for before, after in zip(states, states[1:]):
+        life = before.lifetimes
+        ending = np.asarray(life.age + TINY.meta.num_inner_updates >= life.length)
+        full_ids |= set(np.asarray(life.level_ids)[ending & np.asarray(life.full)].tolist())
+        stored = set(np.asarray(after.buffer.ids)[np.asarray(after.buffer.filled)].tolist())
+        assert stored <= full_ids
+    assert not bool(np.asarray(states[0].lifetimes.full)[1:].all())  # there were shortened ones
+    assert sum(m.get("lifetime/reported", 0) for m in logs) < sum(m["lifetime/ended"] for m in logs)
 
 
 def test_non_finite_meta_gradient_is_skipped_not_applied(trainer, run):

@@ -1,7 +1,8 @@
 """MinAtar through gymnax, checked against the reference `minatar` package.
 
 Parity: for the same policies, the episodic returns (and lengths) of gymnax's port (as
-wrapped by `groove_core.envs.minatar.MinAtar`, sticky actions 0.1) and of the reference
+wrapped by `groove_core.envs.minatar.MinAtar`, with sticky actions 0.1 selected; the default
+is none, the paper's protocol) and of the reference
 `minatar.Environment` (its default sticky actions 0.1) must agree within 4 standard
 errors of their difference (Welch). Seeds are fixed, so the outcome is deterministic;
 4 SE would be exceeded by chance with probability < 1e-4 per comparison, while the
@@ -20,8 +21,10 @@ import minatar
 import numpy as np
 import pytest
 
-from groove_core.envs.minatar import MINATAR_GAMES, MinAtar
+from groove_core.envs.minatar import MINATAR_GAMES, REFERENCE_STICKY_ACTION_PROB, MinAtar
 from groove_core.rollout import collect, reset_envs
+
+STICKY = REFERENCE_STICKY_ACTION_PROB  # parity with the reference package needs its sticky actions
 
 Z_MAX = 4.0
 RANDOM, FIXED, TRACK = 0, 1, 2  # policy modes
@@ -139,14 +142,14 @@ def runners():
 
     def get(game, num_episodes):
         if (game, num_episodes) not in cache:
-            cache[game, num_episodes] = _gymnax_runner(MinAtar(game), num_episodes)
+            cache[game, num_episodes] = _gymnax_runner(MinAtar(game, sticky_action_prob=STICKY), num_episodes)
         return cache[game, num_episodes]
 
     return get
 
 
 def _parity(game, runners):
-    env = MinAtar(game)
+    env = MinAtar(game, sticky_action_prob=STICKY)
     max_steps = int(env.max_episode_steps(env.default_params))
     for seed, (label, mode, fixed, n) in enumerate(PARITY[game]):
         gx = runners(game, n)(seed, mode, fixed)
@@ -168,7 +171,7 @@ def test_parity_with_reference_slow(game, runners):
 def test_parity_check_catches_missing_sticky_actions(runners):
     """Negative control: the reference *without* sticky actions differs detectably from the
     sticky gymnax wrapper under the ball-tracking policy, so the check above has power."""
-    env = MinAtar("breakout")
+    env = MinAtar("breakout", sticky_action_prob=STICKY)
     gx = runners("breakout", 1000)(2, TRACK)
     ref = _reference_episodes("breakout", TRACK, 30, 7, int(env.max_episode_steps(env.default_params)), sticky=0.0)
     assert _welch_z(gx[0], ref[0]) > Z_MAX
@@ -188,7 +191,7 @@ def test_without_sticky_actions_tracking_matches_reference_exactly():
 
 @pytest.mark.parametrize("game", sorted(MINATAR_GAMES))
 def test_spaces_match_reference(game):
-    env = MinAtar(game)
+    env = MinAtar(game, sticky_action_prob=STICKY)
     ref = minatar.Environment(game)
     assert env.observation_shape == tuple(ref.state_shape())
     assert env.num_actions == len(ref.minimal_action_set())
@@ -205,7 +208,7 @@ def test_spaces_match_reference(game):
 
 @pytest.fixture(scope="module")
 def breakout_rollout():
-    env = MinAtar("breakout")
+    env = MinAtar("breakout", sticky_action_prob=STICKY)
     params = env.default_params
     num_envs, length = 4, 64
 
@@ -272,10 +275,14 @@ def test_sticky_actions_repeat_the_previous_action():
         state = env.reset(jax.random.key(0), params)
         return np.asarray(jax.lax.scan(_step, state, jax.random.split(jax.random.key(1), 5))[1])
 
-    env = MinAtar("breakout")
+    env = MinAtar("breakout", sticky_action_prob=STICKY)
     start = int(jnp.argmax(env.observe(env.reset(jax.random.key(0), params), params)[9, :, 0]))
     np.testing.assert_array_equal(paddle_columns(MinAtar("breakout", sticky_action_prob=1.0)), start)
     assert paddle_columns(MinAtar("breakout", sticky_action_prob=0.0))[-1] > start
+
+
+def test_default_is_the_papers_protocol_without_sticky_actions():
+    assert MinAtar("breakout").sticky_action_prob == 0.0 and STICKY == 0.1
 
 
 def test_static_and_validation():

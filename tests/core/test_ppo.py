@@ -95,3 +95,11 @@ def test_ppo_learns_sparse():
     opt = float(optimal_return(level))
     assert np.all(np.asarray(res.final_return) >= 0.9 * opt), res.final_return
     assert float(np.mean(res.random_return)) < 0.5 * opt
+
+
+def test_ppo_update_raises_the_return_of_a_bandit():
+    """Fails if the update's sign is flipped (the same bandit as A2C's test)."""
+    from test_a2c import bandit_return
+
+    assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=0.3, value_lr=0.3))) > 0.8
+    assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=-0.3, value_lr=0.3))) < 0.1

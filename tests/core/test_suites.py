@@ -78,9 +78,15 @@ def test_curve_points_average_chunks_ignoring_empty_updates():
 def test_env_lists_and_groups():
     gw = suites.get_suite("gridworld")
     names = gw.env_names(3)
-    assert names == ("heldout_000", "heldout_001", "heldout_002", "dense", "sparse", "long", "longer", "long_dense")
-    assert gw.resolve_envs(["handcrafted", "heldout_001", "dense"], 3) == suites.HANDCRAFTED + ("heldout_001",)
+    # Each handcrafted level at 8 layout seeds by default.
+    layouts = tuple(f"{n}@{i}" for n in ("dense", "sparse", "long", "longer", "long_dense") for i in range(8))
+    assert names == ("heldout_000", "heldout_001", "heldout_002") + layouts
+    assert gw.resolve_envs(["handcrafted", "heldout_001", "dense@3"], 3) == layouts + ("heldout_001",)
+    assert gw.resolve_envs(["dense", "long@12"], 3) == ("dense", "long@12")  # any layout seed by name
     assert gw.resolve_envs(None, 3) == names
+    for bad in ("dense@x", "nope@1"):
+        with pytest.raises(ValueError):
+            gw.resolve_envs([bad], 3)
     with pytest.raises(ValueError, match="heldout_003"):
         gw.resolve_envs(["heldout_003"], 3)
     assert suites.get_suite("minatar").env_names() == ("asterix", "breakout", "freeway", "space_invaders")
@@ -89,6 +95,17 @@ def test_env_lists_and_groups():
         suites.get_suite("atari").resolve_envs(["Breakout"])
     with pytest.raises(ValueError, match="unknown suite"):
         suites.get_suite("procgen")
+
+
+def test_layouts_are_distinct_levels_and_their_spread_is_reported():
+    a, b = suites.gridworld_level("long@0"), suites.gridworld_level("long@1")
+    assert int(a.start) != int(b.start) or not np.array_equal(np.asarray(a.obj_cell), np.asarray(b.obj_cell))
+    assert np.array_equal(np.asarray(suites.gridworld_level("long").obj_cell), np.asarray(a.obj_cell))
+    spread = suites.layout_spread({"long@0": np.array([0.2, 0.4]), "long@1": np.array([1.0, 1.0]),
+                                   "heldout_000": np.array([5.0, 5.0])})
+    assert set(spread) == {"long"}
+    assert spread["long"]["layouts"] == 2 and spread["long"]["mean"] == pytest.approx(0.65)
+    assert (spread["long"]["min"], spread["long"]["max"]) == (pytest.approx(0.3), 1.0)
 
 
 def test_heldout_levels_are_fixed_and_not_the_cli_random_stream():

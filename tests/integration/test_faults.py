@@ -18,7 +18,7 @@ import pytest
 
 from groove_core.curriculum import antagonist_cache
 from groove_core.metatrain import trainer_for
-from services import checkpoints, config, paths
+from services import config, paths
 from services.checkpoints import Checkpointer
 
 from cli_checks import signal_console_train

@@ -19,7 +19,7 @@ import pytest
 from PIL import Image
 
 from groove_core.metatrain import trainer_for
-from services import checkpoints, config, paths
+from services import config, paths
 from services.checkpoints import Checkpointer
 from services.cli import main
 

@@ -53,6 +53,22 @@ def test_ppo_baseline_on_a_random_level(capsys):
     assert got["random_policy_return"] <= got["optimal_return"] + 0.1 + 0.05 * abs(got["optimal_return"])
 
 
+def test_a_handcrafted_level_is_trained_on_eight_layouts_by_default(capsys):
+    code, out, err = run(capsys, "--algo", "a2c", "--env", "gridworld:long", "--seeds", "1", "--updates", "3")
+    assert code == 0, err
+    got = one_json_line(out)
+    assert [x["level_seed"] for x in got["layouts"]] == list(range(8))
+    means = [x["mean_return"] for x in got["layouts"]]
+    assert got["mean_return"] == pytest.approx(sum(means) / 8)
+    assert got["layout_spread"]["min"] == pytest.approx(min(means)) and got["layout_spread"]["max"] == pytest.approx(max(means))
+    opts = [x["optimal_return"] for x in got["layouts"]]
+    assert len(set(round(o, 4) for o in opts)) > 1  # the layouts are different levels
+    for x in got["layouts"]:
+        assert x["optimal_return"] == pytest.approx(float(optimal_return(handcrafted_level("long", x["level_seed"]))), rel=1e-5)
+    code, out, _ = run(capsys, "--algo", "a2c", "--env", "gridworld:long", "--seeds", "1", "--updates", "3", "--layouts", "2")
+    assert code == 0 and len(one_json_line(out)["layouts"]) == 2
+
+
 @pytest.mark.parametrize(
     "argv, words",
     [
@@ -68,6 +84,9 @@ def test_ppo_baseline_on_a_random_level(capsys):
         (["--algo", "a2c", "--env", "gridworld:sparse", "--updates", "0"], "--updates must be positive"),
         (["--algo", "a2c", "--env", "gridworld:sparse", "--seed", "-1"], "out of range"),
         (["--algo", "a2c", "--env", "gridworld:sparse", "--json", "/nonexistent/dir/x.json"], "does not exist"),
+        (["--algo", "a2c", "--env", "gridworld:sparse", "--layouts", "0"], "--layouts must be positive"),
+        (["--algo", "a2c", "--env", "gridworld:sparse", "--layouts", "2", "--seed", "1"], "give one of them"),
+        (["--algo", "a2c", "--env", "gridworld:random:3", "--layouts", "2"], "handcrafted"),
     ],
 )
 def test_bad_arguments_are_one_line_usage_errors(capsys, argv, words):

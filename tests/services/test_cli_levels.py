@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 
 import jax
 import pytest
@@ -87,3 +88,20 @@ def test_a_failed_write_is_a_runtime_failure(capsys, tmp_path, monkeypatch):
     monkeypatch.setattr(render, "render_level", refuse)
     code, out, err = run(capsys, "show", "dense", "--png", str(tmp_path / "x.png"))
     assert code == 1 and "could not write" in one_line_error(err) and out == ""
+
+
+def test_show_writes_the_layout_as_json(capsys, tmp_path):
+    out_file = tmp_path / "longer.json"
+    code, out, err = run(capsys, "show", "longer", "--seed", "3", "--json", str(out_file))
+    assert code == 0, err
+    assert one_json_line(out) == {"level": "longer", "seed": 3, "json": str(out_file)}
+    d = json.loads(out_file.read_text())
+    assert {"height", "width", "walls", "start", "max_steps", "lifetime", "objects"} <= set(d)
+    assert d["height"] == d["width"] == 9 and len(d["walls"]) == 9 and all(len(r) == 9 for r in d["walls"])
+    # Longer Horizon's wall: column 4 except rows 1 and 7.
+    assert [r for r in range(9) if d["walls"][r][4]] == [0, 2, 3, 4, 5, 6, 8]
+    assert d["max_steps"] == 2000 and d["lifetime"] == 2500 and len(d["objects"]) == 7
+    cells = [tuple(o["cell"]) for o in d["objects"]] + [tuple(d["start"])]
+    assert len(set(cells)) == 8 and all(d["walls"][r][c] == 0 for r, c in cells)
+    assert {o["reward"] for o in d["objects"]} == {1.0, -1.0}
+    assert set(d["objects"][0]) == {"cell", "reward", "p_terminate", "p_respawn"}

@@ -66,7 +66,7 @@ def test_flat_params_cover_every_field():
     params = config.flat_params(cfg)
     assert params["curriculum.replay_prob"] == "0.5" and params["lpg.hidden"] == "16"
     assert params["meta.lifetime_minibatch"] == "null" and params["stagger"] == "true"
-    assert params["levels.lifetime_range"] == "[10, 20]"
+    assert params["levels.lifetime_range"] == "[4, 10]"
 
     def leaves(obj, prefix=""):
         for f in dataclasses.fields(obj):
@@ -110,6 +110,9 @@ def test_flat_params_cover_every_field():
         ("levels.lifetime_range=[9, 3]", "levels"),
         ("curriculum.prioritisation=best", "curriculum"),  # the core's LevelSampler checks
         ("curriculum.temperature=0", "curriculum"),
+        ("levels.wall_cells=40", "levels"),  # more than max_size² = 25 cells
+        ("curriculum.min_fill=2", "curriculum.min_fill"),
+        ("antagonist.max_seeds=1", "antagonist.max_seeds"),  # below antagonist.seeds
     ],
 )
 def test_bad_values_are_usage_errors_naming_the_key(override, key):
@@ -118,6 +121,21 @@ def test_bad_values_are_usage_errors_naming_the_key(override, key):
     msg = str(e.value)
     assert f"'{key}'" in msg, msg
     assert "\n" not in msg
+
+
+def test_a_replaced_key_names_its_replacement():
+    with pytest.raises(UsageError) as e:
+        config.resolve("smoke", overrides=["levels.max_walls=4"])
+    assert "'levels.max_walls' was replaced by 'levels.wall_cells'" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_paper_preset_replays_only_after_a_level_per_lifetime():
+    cfg = config.resolve("paper")
+    assert cfg.curriculum.min_fill is None  # the code default: the number of lifetimes
+    sampler = cfg.curriculum.sampler(cfg.total_lifetimes)
+    assert sampler.min_fill_count == cfg.total_lifetimes == 512
+    cpu = config.resolve("cpu")
+    assert cpu.curriculum.sampler(cpu.total_lifetimes).min_fill_count >= cpu.total_lifetimes
 
 
 def test_bad_layers_are_usage_errors(tmp_path):
