@@ -28,6 +28,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from services.errors import RuntimeFailure
+from services.retention import Validation
 
 # 2: the meta-step's phases (per-row keys by global row, the buffer's in-flight record,
 # Lifetimes.full); a version-1 checkpoint is refused with one line.
@@ -73,11 +74,43 @@ class Checkpointer:
 
     def __init__(self, directory: str | Path, max_to_keep: int = 3):
         self.directory = Path(directory).expanduser().resolve()
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.max_to_keep = max_to_keep
+        # Retention: the latest `max_to_keep`, the best validated step, and steps whose
+        # validation score is still on its way (`services.retention`).
+        self.validation = Validation(self.directory)
         self._manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+            options=ocp.CheckpointManagerOptions(preservation_policy=self.validation.policy(max_to_keep), create=True),
         )
         self._verified: dict[int, str] = {}  # step -> checksum of copies `restore` checked
+
+    def apply_retention(self) -> None:
+        """Delete what the retention rule no longer keeps now (orbax applies it only when
+        saving; a validation score that arrives after the last save would leave a
+        checkpoint that is neither latest nor best)."""
+        self._manager.wait_until_finished()
+        steps = self.steps()
+        keep = set(steps[-self.max_to_keep:]) | self.validation.keep.steps
+        for step in steps:
+            if step not in keep:
+                self._manager.delete(step)
+
+    def select(self, which: str | int = "latest") -> int:
+        """The step ``which`` names: ``"latest"``, ``"best"`` (the best validated step,
+        the latest while none is scored) or a step number; RuntimeFailure if absent."""
+        steps = self.steps()
+        if not steps:
+            raise RuntimeFailure(f"no checkpoint in {self.directory}")
+        if which == "latest":
+            return steps[-1]
+        if which == "best":
+            best = self.validation.best_step()
+            return best if best in steps else steps[-1]
+        step = int(which)
+        if step not in steps:
+            raise RuntimeFailure(f"no checkpoint at step {step} in {self.directory} (have {', '.join(map(str, steps))})")
+        return step
 
     def steps(self) -> list[int]:
         """Completed (finalised) checkpoints, oldest first."""
@@ -123,10 +156,10 @@ class Checkpointer:
         """The meta of the newest checkpoint whose meta reads; RuntimeFailure if none."""
         return self._first_good(lambda step: self._read_meta(step))[1]
 
-    def restore(self, abstract, max_step: int | None = None) -> Restored:
-        """The newest intact checkpoint (at or below ``max_step``), restored into the
-        structure of ``abstract`` (e.g. `abstract_state(trainer)`), so every leaf keeps
-        its dtype and the pytree its classes."""
+    def restore(self, abstract, max_step: int | None = None, step: int | None = None) -> Restored:
+        """The newest intact checkpoint (at or below ``max_step``; exactly ``step`` when
+        given), restored into the structure of ``abstract`` (`abstract_state(job)`), so
+        every leaf keeps its dtype and the pytree its classes."""
 
         def load(step):
             meta = self._read_meta(step)
@@ -140,7 +173,16 @@ class Checkpointer:
                 raise ValueError(f"state says step {int(state.step)}")
             return state, meta
 
-        step, (state, meta) = self._first_good(load, max_step)
+        if step is not None:
+            try:
+                state, meta = load(step)
+            except FormatMismatch as e:
+                raise RuntimeFailure(f"checkpoint {step} in {self.directory} was written by another version of groove ({e})") from None
+            except Exception as e:  # damaged: no silent fallback to another step that was not asked for
+                reason = " ".join(str(e).split())[:200] or type(e).__name__
+                raise RuntimeFailure(f"checkpoint {step} in {self.directory} is unusable ({reason})") from None
+        else:
+            step, (state, meta) = self._first_good(load, max_step)
         self._verified[step] = meta["checksum"]
         return Restored(state=state, meta=meta, step=step)
 

@@ -98,6 +98,9 @@ def _source_args(p, eta_file: bool) -> None:
     g.add_argument("--run-id", metavar="ID", help="a training run's MLflow run id")
     if eta_file:
         g.add_argument("--eta", metavar="FILE", help="a file written by `groove export-eta`")
+    p.add_argument("--which", default="best", metavar="best|latest|STEP",
+                   help="which checkpoint of the run: the best on its validation set (the default; the "
+                        "latest when none was validated), the latest, or a meta-step")
 
 
 # -- checks before any work ------------------------------------------------------------------
@@ -206,7 +209,13 @@ def load_source(args):
             raise UsageError(f"--eta {args.eta}: {e}") from None
     if args.checkpoint is None and args.run_id is None:
         return None
-    return metatest.load_checkpoint(checkpoint_dir(args))
+    which = args.which
+    if which not in ("best", "latest"):
+        try:
+            which = int(which)
+        except ValueError:
+            raise UsageError(f"--which {args.which!r}: expected best, latest or a meta-step number") from None
+    return metatest.load_checkpoint(checkpoint_dir(args), which)
 
 
 # -- the run ----------------------------------------------------------------------------------

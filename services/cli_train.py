@@ -285,8 +285,8 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
 
-            hook = PeriodicMetatest(job, tracker)
-            _say(f"groove train: Grid-World meta-test every {job.metatest_every} meta-steps")
+            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation)
+            _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
         coord = Coordinator(job, checkpointer, tracker, meta, artifacts, engine=engine, metatest_hook=hook)
         try:
             with warnings.catch_warnings():

@@ -60,9 +60,11 @@ class TrainJobConfig(MetaTrainConfig):
     checkpoints_to_keep: int = 3
     log_every: int = 1  # meta-steps per MLflow metrics row (metrics averaged over them)
     top_levels: int = 4  # highest-score buffer levels rendered as PNG artifacts
-    # The meta-test hook: every `metatest_every` meta-steps (0: never) a Grid-World
-    # meta-test of the current η on `metatest_levels` held-out levels × `metatest_seeds`
-    # agent seeds, `metatest_updates` agent updates each (None: each level's lifetime).
+    # The meta-test hook: at step 0 and every `metatest_every` meta-steps (0: never; a
+    # multiple of `checkpoint_every`) a Grid-World meta-test of the current η on
+    # `metatest_levels` *validation* levels of the run's own level distribution ×
+    # `metatest_seeds` agent seeds, `metatest_updates` agent updates each (None: each
+    # level's lifetime). Its IQM chooses the run's best checkpoint.
     metatest_every: int = 0
     metatest_levels: int = 8
     metatest_seeds: int = 2
@@ -242,6 +244,11 @@ def validate(cfg: TrainJobConfig) -> None:
         raise UsageError(f"config key 'top_levels' must be >= 0, got {cfg.top_levels}")
     if cfg.metatest_every < 0:
         raise UsageError(f"config key 'metatest_every' must be >= 0, got {cfg.metatest_every}")
+    if cfg.metatest_every % cfg.checkpoint_every:
+        raise UsageError(
+            f"config key 'metatest_every' {cfg.metatest_every} must be a multiple of 'checkpoint_every' "
+            f"{cfg.checkpoint_every}: every validated η must be a checkpoint to keep"
+        )
     for key in ("metatest_levels", "metatest_seeds", "metatest_updates"):
         _positive(cfg, key)
     for key in ("meta_lr", "meta.critic_lr", "lpg.policy_lr", "lpg.y_lr"):

@@ -105,6 +105,8 @@ class Coordinator:
         return self.engine.step_count
 
     def start_from_checkpoint(self) -> int:
+        # Validation scores still pending in the process that stopped will not arrive.
+        self.checkpointer.validation.forget_pending()
         restored = self.checkpointer.restore(checkpoints.abstract_state(self.job))
         self.engine.start(restored.state)
         return restored.step
@@ -135,6 +137,8 @@ class Coordinator:
         stop = stop or threading.Event()
         if engine.step_count not in self.checkpointer.steps():
             self.checkpoint()
+        if self.metatest is not None and engine.step_count == 0:
+            self.metatest.on_step(0, engine.eta)  # the untrained η's validation point
         window = _Window(self.trainer.transitions_per_step())
         try:
             while engine.step_count < job.max_steps and not stop.is_set():
@@ -161,6 +165,7 @@ class Coordinator:
             self.checkpointer.wait()
             if self.metatest is not None and engine.step_count >= job.max_steps:
                 self.metatest.collect(wait=True)  # the run's last meta-test points
+                self.checkpointer.apply_retention()
         return engine.step_count < job.max_steps
 
 

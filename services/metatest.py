@@ -47,9 +47,12 @@ class SuiteRequest:
     budget: Budget  # updates None: each environment's default
     baseline_seeds: int
     env_options: tuple = ()  # (key, value) pairs for AtariVecEnv (tests shorten episodes)
+    # The distribution Grid-World level sets (heldout_NNN, validation_NNN) are drawn from;
+    # None: the public code's (`suites.HELDOUT_DIST`). A run's validation set uses its own.
+    level_dist: Any = None
 
     def updates(self, env: str) -> int:
-        return self.budget.updates or suites.default_updates(self.suite, env)
+        return self.budget.updates or suites.default_updates(self.suite, env, self.level_dist)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +66,7 @@ class Task:
     budget: Budget  # with the environment's own number of updates filled in
     role: int  # suites.ROLE_RULE (uses η) or suites.ROLE_BASELINE (A2C)
     env_options: tuple = ()
+    level_dist: Any = None
 
     @property
     def uses_eta(self) -> bool:
@@ -71,7 +75,7 @@ class Task:
 
 def run_task(task: Task, eta) -> EnvOutcome:
     return suites.train_env(task.suite, task.env, task.seeds, task.rule, eta if task.uses_eta else None,
-                            task.budget, task.role, dict(task.env_options) or None)
+                            task.budget, task.role, dict(task.env_options) or None, task.level_dist)
 
 
 def _ray_task_body(task: Task, eta) -> EnvOutcome:
@@ -114,14 +118,20 @@ class Source:
         return dataclasses.replace(self, eta=untrained_eta(self.rule, self.seed), method="untrained", step=0)
 
 
-def load_checkpoint(directory: str | Path) -> Source:
-    """η (and the rule it drives) from the newest intact checkpoint of a training run."""
+def load_checkpoint(directory: str | Path, which: str | int = "latest") -> Source:
+    """η (and the rule it drives) from a training run's checkpoint: ``"latest"`` (the
+    newest intact one), ``"best"`` (the best on the run's validation set; the latest
+    when none was validated) or a meta-step."""
     from services import checkpoints, config
 
     ckpt = checkpoints.Checkpointer(directory)
     meta = ckpt.latest_meta()
     job = config.from_dict(meta["config"])
-    restored = ckpt.restore(checkpoints.abstract_state(job))
+    abstract = checkpoints.abstract_state(job)
+    if which == "latest":
+        restored = ckpt.restore(abstract)
+    else:
+        restored = ckpt.restore(abstract, step=ckpt.select(which))
     return Source(
         rule=job.lpg,
         eta=restored.state.eta,
@@ -222,10 +232,10 @@ def _groups(seeds: Iterable[int], size: int) -> list[tuple[int, ...]]:
     return [tuple(seeds[i : i + size]) for i in range(0, len(seeds), max(1, size))]
 
 
-def _env_identity(suite: str, env: str):
+def _env_identity(suite: str, env: str, level_dist=None):
     if suite == "atari":
         return None, f"atari:{env}"
-    e, params = suites.env_and_params(suite, env)
+    e, params = suites.env_and_params(suite, env, level_dist)
     return params, repr(e)
 
 
@@ -245,17 +255,19 @@ def plan(requests: list[SuiteRequest], rule, cache: BaselineCache, seeds_per_tas
         for env in req.envs:
             budget = dataclasses.replace(req.budget, updates=req.updates(env))
             for group in _groups(range(req.seeds), seeds_per_task):
-                p.rule_tasks.append(Task(req.suite, env, group, learned, budget, suites.ROLE_RULE, req.env_options))
+                p.rule_tasks.append(Task(req.suite, env, group, learned, budget, suites.ROLE_RULE, req.env_options,
+                                         req.level_dist))
             if spec.normalizer != "a2c":
                 continue
             a2c = suites.baseline_rule(req.suite)
-            params, env_repr = _env_identity(req.suite, env)
+            params, env_repr = _env_identity(req.suite, env, req.level_dist)
             key = baseline_key(req.suite, env, budget, budget.updates, a2c, params, env_repr)
             have = cache.lookup(key, range(req.baseline_seeds))
             p.keys[req.suite, env], p.cached[req.suite, env] = key, have
             missing = [s for s in range(req.baseline_seeds) if s not in have]
             for group in _groups(missing, seeds_per_task):
-                p.baseline_tasks.append(Task(req.suite, env, group, a2c, budget, suites.ROLE_BASELINE, req.env_options))
+                p.baseline_tasks.append(Task(req.suite, env, group, a2c, budget, suites.ROLE_BASELINE, req.env_options,
+                                             req.level_dist))
     return p
 
 

@@ -1,5 +1,12 @@
-"""The meta-test hook of meta-training: every M meta-steps a small Grid-World meta-test of
-the current η runs as Ray tasks, off the critical path.
+"""The meta-test hook of meta-training: at step 0 and every M meta-steps a small
+Grid-World meta-test of the current η, on the run's *validation* levels, runs as Ray
+tasks, off the critical path.
+
+The validation levels (``validation_NNN``) come from the run's own training distribution
+under a seed of their own (`suites.VALIDATION_SEED`), so they share no level with the
+training stream or with `groove metatest`'s held-out test set; they choose the run's
+best checkpoint (`services.retention`), and nothing is reported on them as a result.
+M is a multiple of the checkpoint interval, so every validated η is a checkpoint.
 
 The coordinator calls `on_step` after each meta-step. A launch snapshots η (the tasks get
 it through the object store) and returns at once. Finished meta-tests are collected
@@ -15,18 +22,20 @@ import jax
 
 from services import metatest
 from services.baseline_cache import BaselineCache
-from groove_core.evaluation.suites import Budget, get_suite
+from groove_core.evaluation.suites import Budget, validation_name
 
 
 class PeriodicMetatest:
-    def __init__(self, job, tracker, executor=None, cache: BaselineCache | None = None):
+    def __init__(self, job, tracker, executor=None, cache: BaselineCache | None = None, validation=None):
         self.every = job.metatest_every
         self.rule = job.lpg
         self.tracker = tracker
-        envs = get_suite("gridworld").env_names(job.metatest_levels)[: job.metatest_levels]
+        self.validation = validation  # a `retention.Validation`: where the scores go
+        envs = tuple(validation_name(i) for i in range(job.metatest_levels))
         budget = Budget(updates=job.metatest_updates, num_envs=job.meta.num_envs,
                         rollout_len=job.meta.rollout_len, eval_episodes=job.eval_episodes)
-        self.request = metatest.SuiteRequest("gridworld", envs, job.metatest_seeds, budget, job.metatest_seeds)
+        self.request = metatest.SuiteRequest("gridworld", envs, job.metatest_seeds, budget, job.metatest_seeds,
+                                             level_dist=job.levels)
         self.executor = executor if executor is not None else metatest.RayExecutor()
         self.cache = cache if cache is not None else BaselineCache()
         self.pending: list[tuple[int, metatest.PendingMetatest]] = []
@@ -40,6 +49,8 @@ class PeriodicMetatest:
                 info={"source": {"meta_step": step}},
             )
             self.pending.append((step, pending))
+            if self.validation is not None:
+                self.validation.expect(step)
 
     def collect(self, wait: bool) -> None:
         """Log every finished meta-test (all of them, waiting, when ``wait``)."""
@@ -54,14 +65,16 @@ class PeriodicMetatest:
     def _log(self, step: int, result: dict) -> None:
         agg = result["aggregate"]
         metrics = {
-            "metatest/gridworld_iqm": agg["iqm"],
-            "metatest/gridworld_iqm_ci_low": agg["iqm_ci"][0],
-            "metatest/gridworld_iqm_ci_high": agg["iqm_ci"][1],
-            "metatest/gridworld_mean": agg["mean"],
-            "metatest/gridworld_optimality_gap": agg["optimality_gap"],
+            "validation/gridworld_iqm": agg["iqm"],
+            "validation/gridworld_iqm_ci_low": agg["iqm_ci"][0],
+            "validation/gridworld_iqm_ci_high": agg["iqm_ci"][1],
+            "validation/gridworld_mean": agg["mean"],
+            "validation/gridworld_optimality_gap": agg["optimality_gap"],
         }
         if "fraction_below_75" in result:
-            metrics["metatest/gridworld_fraction_below_75"] = result["fraction_below_75"]
+            metrics["validation/gridworld_fraction_below_75"] = result["fraction_below_75"]
         if self.tracker is not None:
             self.tracker.log_metrics(metrics, step)
+        if self.validation is not None:
+            self.validation.record(step, agg["iqm"])
         self.logged.append(step)

@@ -61,6 +61,9 @@ PAPER_TRAIN_STEPS = 100_000  # MinAtar and Atari "train steps" = agent updates
 # random one; an η does not depend on a table's size, so levels larger than a training
 # run's are fair game.
 HELDOUT_DIST = LevelDistribution()
+# Validation levels (``validation_NNN``): drawn under a seed of their own, so they share
+# no level with the held-out test set; used to choose checkpoints, never to report.
+VALIDATION_SEED = 0x7A11D
 HELDOUT_SEED = 0
 NUM_HELDOUT = 64
 HANDCRAFTED = tuple(HANDCRAFTED_SPECS)
@@ -136,7 +139,7 @@ class Suite:
         out: list[str] = []
         for name in names:
             for n in groups.get(name, (name,)):
-                if n not in known and not _is_layout(n) and not (self.name == "gridworld" and n in HANDCRAFTED):
+                if n not in known and not (self.name == "gridworld" and (_is_layout(n) or n in HANDCRAFTED or n.startswith("validation_") and _set_index(n))):
                     raise ValueError(f"unknown {self.name} environment {n!r}; {self._choices(known)}")
                 if n not in out:
                     out.append(n)
@@ -197,9 +200,21 @@ def heldout_name(i: int) -> str:
     return f"heldout_{i:03d}"
 
 
-@functools.lru_cache(maxsize=4)
-def _heldout_set(num: int):
-    return jax.device_get(heldout.heldout_levels(num, HELDOUT_SEED, HELDOUT_DIST))
+def validation_name(i: int) -> str:
+    return f"validation_{i:03d}"
+
+
+LEVEL_SETS = {"heldout": HELDOUT_SEED, "validation": VALIDATION_SEED}
+
+
+@functools.lru_cache(maxsize=8)
+def _level_set(which: str, num: int, dist: LevelDistribution):
+    return jax.device_get(heldout.heldout_levels(num, LEVEL_SETS[which], dist))
+
+
+def _set_index(name: str) -> tuple[str, int] | None:
+    which, _, index = name.rpartition("_")
+    return (which, int(index)) if which in LEVEL_SETS and index.isdigit() else None
 
 
 def _is_layout(name: str) -> bool:
@@ -207,12 +222,15 @@ def _is_layout(name: str) -> bool:
     return bool(sep) and level in HANDCRAFTED and layout.isdigit() and int(layout) < 2**31
 
 
-def gridworld_level(name: str):
-    """The `Level` of a Grid-World suite name (``NAME@LAYOUT``: a handcrafted level's
-    layout seed; a plain handcrafted name is layout 0)."""
-    if name.startswith("heldout_"):
-        i = int(name.split("_", 1)[1])
-        levels = _heldout_set(max(NUM_HELDOUT, 1 << i.bit_length()))  # level i does not depend on the set size
+def gridworld_level(name: str, dist: LevelDistribution | None = None):
+    """The `Level` of a Grid-World suite name: ``heldout_NNN`` / ``validation_NNN`` from
+    ``dist`` (default `HELDOUT_DIST`, the public code's) under the set's own seed;
+    ``NAME@LAYOUT`` a handcrafted level at a layout seed (a plain name is layout 0)."""
+    found = _set_index(name)
+    if found is not None:
+        which, i = found
+        # Level i does not depend on the set's size.
+        levels = _level_set(which, max(NUM_HELDOUT, 1 << i.bit_length()), dist or HELDOUT_DIST)
         return jax.tree.map(lambda a: jnp.asarray(a[i]), levels)
     return handcrafted_level(*split_layout(name))
 
@@ -236,16 +254,17 @@ def layout_spread(scores: dict) -> dict:
     return out
 
 
-def gridworld_env(name: str) -> GridWorld:
-    """Held-out levels fit the distribution's table; the handcrafted five need the full one.
-    A zero-initialised table's unused rows never change, so the size does not change a result."""
-    return gridworld_for(HELDOUT_DIST) if name.startswith("heldout_") else GridWorld()
+def gridworld_env(name: str, dist: LevelDistribution | None = None) -> GridWorld:
+    """Held-out and validation levels fit their distribution's table; the handcrafted five
+    need the full one. A zero-initialised table's unused rows never change, so the size
+    does not change a result."""
+    return gridworld_for(dist or HELDOUT_DIST) if _set_index(name) else GridWorld()
 
 
-def env_and_params(suite: str, name: str):
-    """``(env, params)`` of an in-jit environment."""
+def env_and_params(suite: str, name: str, dist: LevelDistribution | None = None):
+    """``(env, params)`` of an in-jit environment (``dist``: of Grid-World level sets)."""
     if suite == "gridworld":
-        return gridworld_env(name), gridworld_level(name)
+        return gridworld_env(name, dist), gridworld_level(name, dist)
     if suite == "minatar":
         from groove_core.envs.minatar import MinAtar
 
@@ -254,12 +273,12 @@ def env_and_params(suite: str, name: str):
     raise ValueError(f"suite {suite!r} does not run inside jit")
 
 
-def default_updates(suite: str, name: str) -> int:
+def default_updates(suite: str, name: str, dist: LevelDistribution | None = None) -> int:
     """The budget of ``name`` when none is given."""
     spec = get_suite(suite)
     if spec.default_updates is not None:
         return spec.default_updates
-    return int(gridworld_level(name).lifetime)
+    return int(gridworld_level(name, dist).lifetime)
 
 
 # -- keys --------------------------------------------------------------------------------
@@ -304,16 +323,18 @@ def _jitted(trainer: Trainer):
 
 
 def train_env(suite: str, env_name: str, seeds, rule, meta_params=None, budget: Budget = Budget(),
-              role: int = ROLE_RULE, env_options: dict | None = None) -> EnvOutcome:
+              role: int = ROLE_RULE, env_options: dict | None = None,
+              level_dist: LevelDistribution | None = None) -> EnvOutcome:
     """Train fresh agents with ``rule`` (η = ``meta_params``) on one environment, one per
     seed in ``seeds``; in-jit suites vmap the seeds, Atari trains them one after another.
-    ``rule`` is used as given (see `rule_for`). ``env_options`` go to `AtariVecEnv`."""
+    ``rule`` is used as given (see `rule_for`). ``env_options`` go to `AtariVecEnv`;
+    ``level_dist`` is the distribution of Grid-World level sets (default `HELDOUT_DIST`)."""
     budget.validate()
     seeds = tuple(int(s) for s in seeds)
-    updates = budget.updates or default_updates(suite, env_name)
+    updates = budget.updates or default_updates(suite, env_name, level_dist)
     if suite == "atari":
         return _train_atari(env_name, seeds, rule, meta_params, budget, updates, role, env_options)
-    env, params = env_and_params(suite, env_name)
+    env, params = env_and_params(suite, env_name, level_dist)
     respect = suite == "gridworld"
     if respect:
         # The budget becomes the level's lifetime: the curve's chunks then span it.

@@ -28,8 +28,9 @@ antagonist:
   algo: a2c
 max_steps: 800
 checkpoint_every: 50
-# A Grid-World meta-test of the current η every 200 meta-steps (8 held-out levels × 2
-# seeds, 150 agent updates each), as Ray tasks beside training.
+# A Grid-World meta-test of the current η at step 0 and every 200 meta-steps (8 validation
+# levels of the training distribution × 2 seeds, 150 agent updates each), as Ray tasks
+# beside training; its IQM picks the best checkpoint, which is kept.
 metatest_every: 200
 metatest_levels: 8
 metatest_seeds: 2

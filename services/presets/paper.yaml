@@ -34,8 +34,9 @@ max_steps: 10000
 checkpoint_every: 100
 log_every: 1
 experiment: groove-paper
-# A Grid-World meta-test of the current η every 250 meta-steps on 16 held-out levels ×
+# A Grid-World meta-test of the current η at step 0 and every 200 meta-steps (a multiple of
+# checkpoint_every) on 16 validation levels of the training distribution ×
 # 4 seeds, each for its own lifetime, as Ray tasks (GPU fractions where GPUs exist).
-metatest_every: 250
+metatest_every: 200
 metatest_levels: 16
 metatest_seeds: 4

@@ -1,5 +1,7 @@
-"""The meta-test hook of `groove train`: every M meta-steps a Grid-World meta-test of the
-current η runs as Ray tasks, and its aggregate lands in the training run at that step."""
+"""The meta-test hook of `groove train`: at step 0 and every M meta-steps a Grid-World
+meta-test of the current η on the run's validation levels runs as Ray tasks, its
+aggregate lands in the training run at that step, and the best validated checkpoint is
+kept however many later ones are written."""
 
 import math
 
@@ -7,29 +9,38 @@ from mlflow import MlflowClient
 
 from cli_checks import run_cli
 from services import paths
+from services.checkpoints import Checkpointer
 
 
 def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     uri = paths.sqlite_uri(tmp_path / "mlflow.db")
     code, out, err = run_cli(
         capsys, "train", "--preset", "smoke", "--tracking-uri", uri, "--checkpoint-dir", str(tmp_path / "ckpt"),
-        "--max-steps", "4", "-o", "metatest_every=2", "-o", "metatest_levels=2", "-o", "metatest_seeds=1",
-        "-o", "metatest_updates=4",
+        "--max-steps", "8", "-o", "checkpoint_every=2", "-o", "checkpoints_to_keep=1", "-o", "metatest_every=2",
+        "-o", "metatest_levels=2", "-o", "metatest_seeds=1", "-o", "metatest_updates=4",
     )
     assert code == 0, err[-2000:]
     client = MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("groove-smoke").experiment_id])
-    history = client.get_metric_history(run.info.run_id, "metatest/gridworld_iqm")
-    # Launched at steps 2 and 4; the last is collected before the run ends.
-    assert sorted(m.step for m in history) == [2, 4]
+    history = client.get_metric_history(run.info.run_id, "validation/gridworld_iqm")
+    # Launched at steps 0, 2, 4, 6, 8; the last is collected before the run ends.
+    assert sorted(m.step for m in history) == [0, 2, 4, 6, 8]
     assert all(math.isfinite(m.value) for m in history)
-    lows = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "metatest/gridworld_iqm_ci_low")}
-    highs = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "metatest/gridworld_iqm_ci_high")}
+    lows = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "validation/gridworld_iqm_ci_low")}
+    highs = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "validation/gridworld_iqm_ci_high")}
     for m in history:
         assert lows[m.step] <= m.value <= highs[m.step]
+    # Retention: the latest checkpoint and the best validated one, nothing else.
+    scores = {m.step: m.value for m in history}
+    best = max(sorted(scores), key=lambda s: scores[s])
+    ckpt = Checkpointer(tmp_path / "ckpt")
+    assert ckpt.steps() == sorted({best, 8})
+    assert ckpt.validation.best_step() == best and ckpt.select("best") == best and ckpt.select("latest") == 8
 
 
 def test_metatest_keys_are_validated(capsys):
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "-o", "metatest_every=2")  # checkpoint_every 3
+    assert code == 2 and "multiple of 'checkpoint_every'" in err
     code, _, err = run_cli(capsys, "train", "--preset", "smoke", "-o", "metatest_every=-1")
     assert code == 2 and "metatest_every" in err
     code, _, err = run_cli(capsys, "train", "--preset", "smoke", "-o", "metatest_seeds=0")

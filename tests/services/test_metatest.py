@@ -338,3 +338,34 @@ def test_checkpoint_of_another_format_is_one_line(tmp_path, monkeypatch):
     code, _, err = cli("export-eta", "--checkpoint", str(directory), "--out", str(tmp_path / "e"))
     assert code != 0
     assert "another version of groove" in one_line_error(err) and "format version 1" in one_line_error(err)
+
+
+def test_which_checkpoint_best_latest_or_a_step(tmp_path):
+    """`--which best` (the default) takes the best validated step, `latest` the newest,
+    a number that step; retention keeps the best beside the latest few."""
+    job = config.resolve("smoke")
+    state = trainer_for(job.global_core()).init()
+    directory = tmp_path / "run"
+    ckpt = checkpoints.Checkpointer(directory, max_to_keep=1)
+    meta = {"config": config.to_dict(job), "run_id": None}
+    etas = {}
+    for step in (0, 3, 6):
+        etas[step] = jax.tree.map(lambda x, s=step: x + s, state.eta)
+        ckpt.save(state.replace(eta=etas[step], step=state.step + step), meta)
+        ckpt.wait()
+        ckpt.validation.expect(step)
+        ckpt.validation.record(step, {0: 0.2, 3: 0.9, 6: 0.5}[step])
+    ckpt.apply_retention()
+    assert ckpt.steps() == [3, 6]  # the latest (6) and the best (3); 0 went
+    ckpt.close()
+    for which, step in (("best", 3), ("latest", 6), (6, 6)):
+        src = metatest.load_checkpoint(directory, which)
+        assert src.step == step and np.array_equal(jax.tree.leaves(src.eta)[0], jax.tree.leaves(etas[step])[0])
+    code, _, err = cli("export-eta", "--checkpoint", str(directory), "--out", str(tmp_path / "e.groove"))
+    assert code == 0 and "meta-step 3" in _ + err
+    code, out, err = cli("export-eta", "--checkpoint", str(directory), "--which", "latest", "--out", str(tmp_path / "e"))
+    assert code == 0 and "meta-step 6" in out
+    code, _, err = cli("export-eta", "--checkpoint", str(directory), "--which", "4", "--out", str(tmp_path / "e"))
+    assert code != 0 and "no checkpoint at step 4" in one_line_error(err)
+    code, _, err = cli("export-eta", "--checkpoint", str(directory), "--which", "first", "--out", str(tmp_path / "e"))
+    assert code == 2 and "--which 'first'" in one_line_error(err)
