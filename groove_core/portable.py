@@ -42,6 +42,7 @@ import numpy as np
 from flax import serialization, struct
 
 from groove_core.agents import distributions
+from groove_core.envs.base import AutoResetEnv
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
 
@@ -139,7 +140,7 @@ class GymnaxState:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class GymnaxEnv:
+class GymnaxEnv(AutoResetEnv):
     """A gymnax environment behind groove_core's `Environment` interface (params are the
     gymnax env params; ``info["episode_return"]`` is kept in the state)."""
 
@@ -160,22 +161,15 @@ class GymnaxEnv:
     observation_dtype = jnp.float32
     num_tabular_states = None
 
-    def reset(self, key, params):
-        obs, inner = self.env.reset(key, params)
+    def reset_env(self, key, params):
+        obs, inner = self.env.reset_env(key, params)
         return GymnaxState(inner, jnp.asarray(obs, jnp.float32), jnp.zeros((), jnp.float32))
 
-    def step(self, key, state, action, params):
-        out = self.env.step(key, state.inner, action, params)
-        if len(out) == 6:  # gymnax 1.0: (obs, state, reward, terminated, truncated, info)
-            obs, inner, reward, terminated, truncated, _ = out
-            done = jnp.logical_or(terminated, truncated)
-        else:
-            obs, inner, reward, done, _ = out
-            terminated = done
-        reward = jnp.asarray(reward, jnp.float32)
-        ret = state.episode_return + reward
-        nxt = GymnaxState(inner, jnp.asarray(obs, jnp.float32), jnp.where(done, 0.0, ret))
-        return nxt, reward, done, {"episode_return": ret, "terminated": jnp.asarray(terminated, bool)}
+    def step_env(self, key, state, action, params):
+        # gymnax's own `step` splits (transition, reset) the same way (`step_keys`).
+        obs, inner, reward, terminated, _ = self.env.step_env(key, state.inner, action, params)
+        truncated = self.env.is_truncated(inner, params)
+        return GymnaxState(inner, jnp.asarray(obs, jnp.float32), state.episode_return), reward, terminated, truncated
 
     def observe(self, state, params):
         return state.obs

@@ -54,7 +54,7 @@ def _layouts(name: str, args) -> list:
     """``[(level, layout seed)]`` to train on."""
     from groove_core.envs.levels import HANDCRAFTED_SPECS
     from groove_core.evaluation.suites import HANDCRAFTED_LAYOUTS
-    from services.cli_levels import resolve_level
+    from services.cli_common import resolve_level
 
     if args.layouts is not None and args.layouts <= 0:
         raise UsageError(f"--layouts must be positive, got {args.layouts}")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.errors import RuntimeFailure, UsageError
+from services.errors import RuntimeFailure, UsageError, check_writable
 
 AGGREGATES = ("iqm", "mean", "median", "optimality_gap")
 TIE = 1e-9
@@ -208,7 +208,6 @@ def plot_comparison(c: dict, path: Path) -> Path:
 
 
 def run(args) -> int:
-    from services.cli_metatest import writable_file
 
     if len(args.inputs) < 2:
         raise UsageError("compare needs at least two results")
@@ -217,8 +216,8 @@ def run(args) -> int:
         labels = [x.strip() for x in args.labels.split(",")]
         if len(labels) != len(args.inputs) or not all(labels):
             raise UsageError(f"--labels: {len(labels)} labels for {len(args.inputs)} inputs; give one per input")
-    out_png = writable_file("--out", args.out)
-    out_json = writable_file("--json", args.json) if args.json else None
+    out_png = check_writable("--out", args.out)
+    out_json = check_writable("--json", args.json) if args.json else None
     grouped = group([load_input(ref, args.tracking_uri) for ref in args.inputs], labels)
     if args.suite is not None:
         grouped = {k: v for k, v in grouped.items() if k == args.suite}

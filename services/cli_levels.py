@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import json
 
+from services.cli_common import resolve_level
 from services.errors import RuntimeFailure, UsageError, check_writable
-
-_SEED_LIMIT = 2**32  # PRNGKey seeds are 32-bit here (x64 off)
-
 
 def add_parser(sub) -> None:
     p = sub.add_parser("levels", help="show Grid-World levels and their optimal returns")
@@ -42,31 +40,6 @@ def _level_args(p) -> None:
         default=None,
         help="layout seed of a handcrafted level, or the draw of `random` (default 0)",
     )
-
-
-def resolve_level(name: str, seed: int | None):
-    """``(level, seed)`` for a command-line level name; UsageError for anything else."""
-    from groove_core.envs.levels import HANDCRAFTED_SPECS, parse_level
-
-    if name.startswith("random:"):
-        text = name.split(":", 1)[1]
-        try:
-            own = int(text)
-        except ValueError:
-            raise UsageError(f"bad level {name!r}: expected random:SEED with an integer SEED") from None
-        if seed is not None and seed != own:
-            raise UsageError(f"level {name!r} carries its seed; --seed {seed} contradicts it")
-        seed = own
-    elif name != "random" and name not in HANDCRAFTED_SPECS:
-        choices = ", ".join([*HANDCRAFTED_SPECS, "random", "random:SEED"])
-        raise UsageError(f"unknown level {name!r}; choose from {choices}")
-    seed = 0 if seed is None else seed
-    if not 0 <= seed < _SEED_LIMIT:
-        raise UsageError(f"seed {seed} out of range: expected 0 <= seed < {_SEED_LIMIT}")
-    try:
-        return parse_level(name, seed), seed
-    except ValueError as e:
-        raise UsageError(str(e)) from None
 
 
 def level_json(level) -> dict:

@@ -27,7 +27,8 @@ import time
 from pathlib import Path
 
 from services import paths
-from services.errors import RuntimeFailure, UsageError, logged_failure
+from services.cli_common import connect_ray, setup_jax_cache
+from services.errors import RuntimeFailure, UsageError, check_writable, logged_failure
 
 SUITE_CHOICES = ("gridworld", "minatar", "atari", "all")
 DEFAULT_SEEDS = {"gridworld": 5, "minatar": 16, "atari": 5}  # the paper: 16 agents per MinAtar game, 5 on Atari
@@ -109,16 +110,6 @@ def _source_args(p, eta_file: bool) -> None:
 def _positive(name: str, value) -> None:
     if value is not None and value <= 0:
         raise UsageError(f"{name} must be positive, got {value}")
-
-
-def writable_file(flag: str, file: str) -> Path:
-    path = Path(file).expanduser()
-    parent = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise UsageError(f"{flag} {file}: is a directory")
-    if not parent.is_dir():
-        raise UsageError(f"{flag} {file}: directory {str(parent)!r} does not exist")
-    return path
 
 
 def _requests(args) -> list:
@@ -223,7 +214,7 @@ def load_source(args):
 
 def run(args) -> int:
     requests = _requests(args)
-    out_path = writable_file("--json", args.json) if args.json else None
+    out_path = check_writable("--json", args.json) if args.json else None
     if args.address is not None and args.in_process:
         raise UsageError("--address and --in-process exclude each other")
     source = load_source(args)
@@ -251,12 +242,11 @@ def run(args) -> int:
     if not args.in_process:
         import warnings
 
-        from services.cli_train import _connect_ray
 
         with warnings.catch_warnings():
             # JAX is imported by then (the suites were checked); Ray's forked helpers never run JAX.
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            started_ray = _connect_ray(args.address)
+            started_ray = connect_ray(args.address)
     status = "FAILED"
     try:
         if client is not None:
@@ -346,7 +336,7 @@ def _run_all(args, requests, source, method) -> dict:
     from services.baseline_cache import BaselineCache
     from services.progress import progress_bar
 
-    _setup_jax_cache()
+    setup_jax_cache()
     executor = metatest.InProcessExecutor() if args.in_process else metatest.RayExecutor(args.gpu_fraction)
     cache = BaselineCache()
     plan = metatest.plan(requests, source.rule, cache, args.seeds_per_task)
@@ -359,15 +349,6 @@ def _run_all(args, requests, source, method) -> dict:
 
         return metatest.run_metatest(requests, source.rule, source.eta, executor, cache,
                                      seeds_per_task=args.seeds_per_task, on_done=done, info=info)
-
-
-def _setup_jax_cache() -> None:
-    import os
-
-    import jax
-
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(paths.groove_home() / "jax_cache"))
 
 
 def _artifacts(results, payload, run_id) -> list[Path]:
@@ -383,7 +364,7 @@ def _artifacts(results, payload, run_id) -> list[Path]:
 
 
 def run_export(args) -> int:
-    out = writable_file("--out", args.out)
+    out = check_writable("--out", args.out)
     from groove_core.portable import export_eta
 
     source = load_source(args)

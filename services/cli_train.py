@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ import warnings
 from pathlib import Path
 
 from services import config, paths
+from services.cli_common import connect_ray, setup_jax_cache
 from services.errors import RuntimeFailure, UsageError, logged_failure
 
 
@@ -135,57 +135,7 @@ def _looks_like_run_id(ref: str) -> bool:
     return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
 
 
-# -- Ray ---------------------------------------------------------------------------------
-
-
-def _reachable(address: str, timeout: float = 5.0) -> None:
-    """Refuse an address nothing listens on: Ray itself would retry for minutes."""
-    if address in ("auto", "local"):
-        return
-    hostport = address.split("://", 1)[1] if "://" in address else address
-    default_port = 10001 if address.startswith("ray://") else 6379
-    host, _, port = hostport.rpartition(":") if ":" in hostport else (hostport, "", str(default_port))
-    try:
-        port_n = int(port)
-    except ValueError:
-        raise UsageError(f"--address {address}: expected HOST:PORT, auto or ray://HOST:PORT") from None
-    try:
-        with socket.create_connection((host.strip("[]"), port_n), timeout=timeout):
-            pass
-    except OSError as e:
-        raise RuntimeFailure(f"Ray cluster at {address} unreachable: {e.strerror or e}") from None
-
-
-def _connect_ray(address: str | None) -> bool:
-    """Connect to (or start) Ray; True when this call started it (so it shuts it down)."""
-    import ray
-
-    # Inside a `ray job submit` job the cluster's address arrives in RAY_ADDRESS.
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    if address is not None:
-        _reachable(address)
-    if ray.is_initialized():
-        return False  # e.g. a test session's cluster, or a caller that set one up
-    try:
-        if address is None:
-            ray.init(address="local", include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    except ConnectionError as e:
-        raise RuntimeFailure(f"Ray cluster at {address or 'local'} unreachable: {' '.join(str(e).split())}") from None
-    except Exception as e:  # ray raises RuntimeError/ValueError for auth and version problems
-        raise RuntimeFailure(f"could not start or join Ray ({address or 'local'}): {' '.join(str(e).split())[:300]}") from None
-    return True
-
-
 # -- the run ------------------------------------------------------------------------------
-
-
-def _setup_jax_cache() -> None:
-    import jax
-
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(paths.groove_home() / "jax_cache"))
 
 
 def _say(msg: str) -> None:
@@ -201,7 +151,7 @@ def run(args) -> int:
 
     import ray
 
-    started_ray = _connect_ray(args.address)
+    started_ray = connect_ray(args.address)
     try:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         use_gpu = config.check_cluster(job, gpus)
@@ -266,7 +216,7 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
     stop = threading.Event()
     restore_sigint = _install_sigint(stop)
     try:
-        _setup_jax_cache()
+        setup_jax_cache()
         checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep)
         meta = {
             "config": config.to_dict(job),

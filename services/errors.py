@@ -19,7 +19,7 @@ class RuntimeFailure(Exception):
 def check_writable(flag: str, file: str) -> Path:
     """``file`` as a Path, or a UsageError naming ``flag`` when it could not be written:
     caught before any work is done, so a long run never ends in a failed write."""
-    path = Path(file)
+    path = Path(file).expanduser()
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise UsageError(f"{flag} {file}: is a directory")

@@ -190,6 +190,7 @@ class RayEngine:
         self.ended_total = self.ended_total + evaluated
         out["meta/skipped_total"] = int(self.skipped)
         out.update(self.faults.metrics(int(lost.size)))
+        clock.tick("metrics")
         self.timings = dict(clock.phases, step=clock.total)
         jit = [summaries[i]["seconds"] for i in alive]
         self.timings["learner_max"] = max(jit, default=0.0)

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from groove_core.envs.base import AutoResetEnv
+
 MAX_SIZE = 13
 MAX_CELLS = MAX_SIZE * MAX_SIZE
 MAX_OBJECTS = 8
@@ -93,13 +95,8 @@ def move(cell: jax.Array, action: jax.Array, level: Level) -> jax.Array:
     return jnp.where(level.walls[ncell], cell, ncell)
 
 
-def step(key: jax.Array, state: EnvState, action: jax.Array, level: Level):
-    """One transition with automatic reset.
-
-    Returns ``(next_state, reward, done, info)`` where ``info`` holds the finished
-    episode's return (valid where ``done``) and whether it ended by termination
-    (as opposed to the time limit), which bootstrapping needs.
-    """
+def step_env(key: jax.Array, state: EnvState, action: jax.Array, level: Level):
+    """One transition, no reset: ``(state, reward, terminated, truncated)``."""
     # One draw for termination and the respawns: fewer PRNG hashes than split + two draws.
     u = jax.random.uniform(key, (MAX_OBJECTS + 1,))
     cell = move(state.cell, action, level)
@@ -112,17 +109,17 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, level: Level):
     respawn = u[1:] < level.obj_p_respawn
     present = present | (respawn & level.obj_valid)
     t = state.t + 1
-    truncated = t >= level.max_steps
-    done = terminated | truncated
-    episode_return = state.episode_return + reward
-    info = {"episode_return": episode_return, "terminated": terminated}
-    fresh = reset(key, level)
-    next_state = jax.tree.map(
-        lambda a, b: jnp.where(done, a, b),
-        fresh,
-        EnvState(cell=cell, present=present, t=t, episode_return=episode_return),
-    )
-    return next_state, reward, done, info
+    return state.replace(cell=cell, present=present, t=t), reward, terminated, t >= level.max_steps
+
+
+def step(key: jax.Array, state: EnvState, action: jax.Array, level: Level):
+    """One transition with automatic reset (`envs.base.AutoResetEnv.step`).
+
+    Returns ``(next_state, reward, done, info)`` where ``info`` holds the finished
+    episode's return (valid where ``done``) and whether it ended by termination
+    (as opposed to the time limit), which bootstrapping needs.
+    """
+    return _TABULAR.step(key, state, action, level)
 
 
 def mask_index(present: jax.Array) -> jax.Array:
@@ -153,7 +150,7 @@ def observe_features(state: EnvState, level: Level) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class GridWorld:
+class GridWorld(AutoResetEnv):
     """Grid-World behind the common `Environment` interface; ``params`` is a `Level`.
 
     ``observation`` picks the tabular index (lookup-table agents) or the feature planes
@@ -190,11 +187,15 @@ class GridWorld:
     def num_tabular_states(self) -> int | None:
         return self.table_size**2 * (1 << self.table_objects) if self.tabular else None
 
-    def reset(self, key, params):
+    def step_keys(self, key):
+        # The reset is deterministic: the transition's one draw is the step's only one.
+        return key, key
+
+    def reset_env(self, key, params):
         return reset(key, params)
 
-    def step(self, key, state, action, params):
-        return step(key, state, action, params)
+    def step_env(self, key, state, action, params):
+        return step_env(key, state, action, params)
 
     def observe(self, state, params):
         if self.tabular:
@@ -203,3 +204,6 @@ class GridWorld:
 
     def max_episode_steps(self, params):
         return params.max_steps
+
+
+_TABULAR = GridWorld()

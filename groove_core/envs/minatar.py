@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from groove_core.envs.base import AutoResetEnv
+
 # Lower-case game name -> gymnax environment id.
 MINATAR_GAMES = {
     "asterix": "Asterix-MinAtar",
@@ -59,7 +61,7 @@ class MinAtarState:
 
 
 @dataclasses.dataclass(frozen=True)
-class MinAtar:
+class MinAtar(AutoResetEnv):
     """One MinAtar game; hashable, so it can be a static jit argument."""
 
     game: str
@@ -95,31 +97,33 @@ class MinAtar:
     def num_tabular_states(self) -> int | None:
         return None
 
-    def reset(self, key: jax.Array, params: Any) -> MinAtarState:
-        _, inner = self.gymnax_env.reset(key, params)
+    def step_keys(self, key):
+        # As gymnax's own `step` draws them, after the sticky-action draw: key →
+        # (sticky, step), step → (transition, reset).
+        return key, jax.random.split(jax.random.split(key)[1])[1]
+
+    def reset_env(self, key: jax.Array, params: Any) -> MinAtarState:
+        _, inner = self.gymnax_env.reset_env(key, params)
         return MinAtarState(
             inner=inner,
             last_action=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((), jnp.float32),
         )
 
-    def step(self, key: jax.Array, state: MinAtarState, action: jax.Array, params: Any):
-        """``(next_state, reward, done, info)``, reset where ``done`` (gymnax resets itself)."""
+    def carry_over(self, fresh: MinAtarState, last: MinAtarState) -> MinAtarState:
+        # As in the reference, the previous action carries over into the next episode.
+        return fresh.replace(last_action=last.last_action)
+
+    def step_env(self, key: jax.Array, state: MinAtarState, action: jax.Array, params: Any):
+        """One transition of gymnax's dynamics, with sticky actions; no reset."""
         k_sticky, k_step = jax.random.split(key)
         action = jnp.asarray(action, jnp.int32)
         sticky = jax.random.uniform(k_sticky) < self.sticky_action_prob
         action = jnp.where(sticky, state.last_action, action)
-        _, inner, reward, terminated, truncated, _ = self.gymnax_env.step(k_step, state.inner, action, params)
-        reward = reward.astype(jnp.float32)
-        done = jnp.logical_or(terminated, truncated)
-        episode_return = state.episode_return + reward
-        next_state = MinAtarState(
-            inner=inner,
-            last_action=action,
-            episode_return=jnp.where(done, 0.0, episode_return),
-        )
-        info = {"episode_return": episode_return, "terminated": jnp.asarray(terminated, bool)}
-        return next_state, reward, done, info
+        env = self.gymnax_env
+        _, inner, reward, terminated, _ = env.step_env(jax.random.split(k_step)[0], state.inner, action, params)
+        truncated = env.is_truncated(inner, params)
+        return state.replace(inner=inner, last_action=action), reward, terminated, truncated
 
     def observe(self, state: MinAtarState, params: Any) -> jax.Array:
         """float32 [10, 10, C] feature planes."""

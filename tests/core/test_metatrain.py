@@ -11,6 +11,8 @@ from groove_core.lpg.meta import MetaConfig
 from groove_core.lpg.rule import LPGRule
 from groove_core.metatrain import CurriculumConfig, MetaTrainConfig, trainer_for
 
+from tree_checks import trees_equal
+
 TINY = MetaTrainConfig(
     num_lifetimes=4,
     meta=MetaConfig(num_envs=4, num_inner_updates=2, rollout_len=6),
@@ -37,8 +39,7 @@ def run(trainer):
     return states, logs
 
 
-def _leaves_equal(a, b):
-    return all(np.array_equal(x, y, equal_nan=True) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+_leaves_equal = trees_equal
 
 
 def test_run_is_a_function_of_its_seed(trainer, run):

@@ -18,6 +18,9 @@ import textwrap
 from pathlib import Path
 
 import jax
+import pytest
+
+from services import config
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -106,8 +109,18 @@ def test_scaling_benchmark_reports_its_figures(ray_cluster):
     assert abs(ov["value"] - (outside - waited)) < 1e-9
     steps = figures["scaling_meta_steps_per_s"]["value"]
     assert abs(steps - 1 / ov["config"]["step_s"]) < 1e-6 * steps
-    phases = {r["config"]["phase"] for r in rows if r["figure"] == "scaling_phase_seconds"}
-    assert {"dispatch", "gather", "apply", "step", "learner_max"} <= phases
+    phases = {r["config"]["phase"]: r["value"] for r in rows if r["figure"] == "scaling_phase_seconds"}
+    assert {"dispatch", "gather", "apply", "step", "learner_max"} <= set(phases)
+    # Measurements, not identities: the clocked phases account for the step's wall time
+    # (a phase the clock missed would leave a gap), the slowest learner's jitted work is
+    # part of it, and the agent updates counted are the ones the learners did (2 × 2
+    # lifetimes × K per step, over the measured wall time).
+    parts = sum(v for k, v in phases.items() if k not in ("step", "learner_max", "learner_mean"))
+    assert abs(parts - phases["step"]) <= 0.02 * phases["step"] + 2e-3, (parts, phases)
+    assert 0.0 < phases["learner_max"] < phases["step"]
+    k = config.resolve("smoke").meta.num_inner_updates
+    updates = figures["scaling_lifetime_updates_per_s"]["value"]
+    assert updates == pytest.approx(4 * k * steps, rel=1e-6)
 
 
 def test_coordinator_costs_benchmark_reports_its_figures():

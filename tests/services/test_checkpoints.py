@@ -17,6 +17,8 @@ from services import checkpoints, config
 from services.checkpoints import Checkpointer, CheckpointWarning
 from services.errors import RuntimeFailure
 
+from tree_checks import assert_trees_equal
+
 TOTAL, SPLIT = 5, 2  # uninterrupted meta-steps; the step the resumed run restarts from
 
 
@@ -44,18 +46,6 @@ def run(trainer, tmp_path_factory):
         states.append(state)
     ckpt.close()
     return directory, states
-
-
-def assert_trees_equal(a, b):
-    assert jax.tree.structure(a) == jax.tree.structure(b)
-    for path, x, y in zip(
-        (jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(a)[0]),
-        jax.tree.leaves(a),
-        jax.tree.leaves(b),
-    ):
-        x, y = np.asarray(x), np.asarray(y)
-        assert x.dtype == y.dtype and x.shape == y.shape, path
-        assert np.array_equal(x, y, equal_nan=True), path
 
 
 def test_abstract_state_matches_init(trainer, run):

@@ -14,6 +14,8 @@ from groove_core.metatrain import trainer_for
 from services import config
 from services.scorers import LocalPool, ScoreBook, Scorer
 
+from tree_checks import assert_trees_equal
+
 N = 4  # levels handed out per refresh
 
 
@@ -74,11 +76,6 @@ def core_caches(trainer, args):
     return caches
 
 
-def assert_same(a, b):
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        assert np.array_equal(np.asarray(x), np.asarray(y))
-
-
 def test_out_of_order_scores_give_the_core_cache(trainer):
     args = refreshes(trainer)
     want = core_caches(trainer, args)
@@ -103,7 +100,7 @@ def test_out_of_order_scores_give_the_core_cache(trainer):
     pool.released |= set(range(pool.submitted))
     # Ids nobody looked up come in without a wait.
     before = book.waits
-    assert_same(book.cache(), want[-1])
+    assert_trees_equal(book.cache(), want[-1])
     assert book.waits == before and book.in_flight == 0
 
 
@@ -119,5 +116,5 @@ def test_local_pool_is_the_synchronous_core(trainer):
     for a, want in zip(args, core_caches(trainer, args)):
         book.refresh(*a)
         assert book.in_flight == 0
-        assert_same(book.cache(), want)
+        assert_trees_equal(book.cache(), want)
     assert book.waits == 0

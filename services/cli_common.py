@@ -1,0 +1,90 @@
+"""What several `groove` commands share: joining Ray, the JAX compilation cache, level names.
+
+No command module imports another; what two of them need lives here (`tests/test_layout.py`).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+
+from services import paths
+from services.errors import RuntimeFailure, UsageError
+
+SEED_LIMIT = 2**32  # PRNGKey seeds are 32-bit here (x64 off)
+
+
+def setup_jax_cache() -> None:
+    """The persistent compilation cache under the groove home, unless one is set."""
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(paths.groove_home() / "jax_cache"))
+
+
+def reachable(address: str, timeout: float = 5.0) -> None:
+    """Refuse an address nothing listens on: Ray itself would retry for minutes."""
+    if address in ("auto", "local"):
+        return
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    default_port = 10001 if address.startswith("ray://") else 6379
+    host, _, port = hostport.rpartition(":") if ":" in hostport else (hostport, "", str(default_port))
+    try:
+        port_n = int(port)
+    except ValueError:
+        raise UsageError(f"--address {address}: expected HOST:PORT, auto or ray://HOST:PORT") from None
+    try:
+        with socket.create_connection((host.strip("[]"), port_n), timeout=timeout):
+            pass
+    except OSError as e:
+        raise RuntimeFailure(f"Ray cluster at {address} unreachable: {e.strerror or e}") from None
+
+
+def connect_ray(address: str | None) -> bool:
+    """Connect to (or start) Ray; True when this call started it (so it shuts it down)."""
+    import ray
+
+    # Inside a `ray job submit` job the cluster's address arrives in RAY_ADDRESS.
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address is not None:
+        reachable(address)
+    if ray.is_initialized():
+        return False  # e.g. a test session's cluster, or a caller that set one up
+    try:
+        if address is None:
+            ray.init(address="local", include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    except ConnectionError as e:
+        raise RuntimeFailure(f"Ray cluster at {address or 'local'} unreachable: {' '.join(str(e).split())}") from None
+    except Exception as e:  # ray raises RuntimeError/ValueError for auth and version problems
+        raise RuntimeFailure(f"could not start or join Ray ({address or 'local'}): {' '.join(str(e).split())[:300]}") from None
+    return True
+
+
+
+def resolve_level(name: str, seed: int | None):
+    """``(level, seed)`` for a command-line level name; UsageError for anything else."""
+    from groove_core.envs.levels import HANDCRAFTED_SPECS, parse_level
+
+    if name.startswith("random:"):
+        text = name.split(":", 1)[1]
+        try:
+            own = int(text)
+        except ValueError:
+            raise UsageError(f"bad level {name!r}: expected random:SEED with an integer SEED") from None
+        if seed is not None and seed != own:
+            raise UsageError(f"level {name!r} carries its seed; --seed {seed} contradicts it")
+        seed = own
+    elif name != "random" and name not in HANDCRAFTED_SPECS:
+        choices = ", ".join([*HANDCRAFTED_SPECS, "random", "random:SEED"])
+        raise UsageError(f"unknown level {name!r}; choose from {choices}")
+    seed = 0 if seed is None else seed
+    if not 0 <= seed < SEED_LIMIT:
+        raise UsageError(f"seed {seed} out of range: expected 0 <= seed < {SEED_LIMIT}")
+    try:
+        return parse_level(name, seed), seed
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
