@@ -33,8 +33,9 @@ from cli_checks import one_line_error, set_groove_home
 
 RULE = LPGRule(hidden=4)
 TINY = Budget(updates=2, num_envs=2, rollout_len=5, eval_episodes=2)
-# At this budget A2C beats random on the two held-out levels but not on dense (dropped).
-GW = SuiteRequest("gridworld", ("heldout_002", "heldout_007", "dense"), seeds=2, budget=TINY, baseline_seeds=2)
+# At this budget A2C beats random on the two held-out levels but not on dense (dropped);
+# chosen for it when the level space and A2C changed (walls over the padded grid, per-network clips).
+GW = SuiteRequest("gridworld", ("heldout_014", "heldout_018", "dense"), seeds=2, budget=TINY, baseline_seeds=2)
 TOP_KEYS = {"suite", "checkpoint", "envs", "aggregate"}
 AGG_KEYS = {"iqm", "iqm_ci", "mean", "mean_ci", "median", "optimality_gap", "optimality_gap_ci"}
 CLI_TINY = ["--seeds", "2", "--updates", "2", "--num-envs", "2", "--eval-episodes", "2", "--baseline-seeds", "1"]
@@ -73,7 +74,7 @@ def test_result_schema(gridworld):
     _, r = gridworld
     assert TOP_KEYS <= set(r) and r["suite"] == "gridworld"
     assert set(r["aggregate"]) == AGG_KEYS
-    assert list(r["envs"]) == ["heldout_002", "heldout_007", "dense"]
+    assert list(r["envs"]) == ["heldout_014", "heldout_018", "dense"]
     for name, e in r["envs"].items():
         assert len(e["returns"]) == len(e["normalized"]) == 2 and len(e["curve"]) == 2
         if e["a2c_return"] > e["random_return"]:
@@ -162,7 +163,7 @@ def test_table_and_plots(gridworld, tmp_path):
 
     _, r = gridworld
     table = metatest.format_table(r)
-    assert "heldout_007" in table and "iqm" in table and "levels under 75% of A2C" in table
+    assert "heldout_018" in table and "iqm" in table and "levels under 75% of A2C" in table
     files = metatest.write_plots(r, tmp_path)
     assert [f.name for f in files] == ["gridworld_curves.png", "gridworld_scores.png", "gridworld_profile.png"]
     for f in files:
@@ -173,7 +174,7 @@ def test_mlflow_rows(gridworld):
     _, r = gridworld
     rows = metatest.mlflow_metrics({"gridworld": r})
     keys = {k for k, _, _ in rows}
-    assert {"gridworld/iqm", "gridworld/iqm_ci_low", "gridworld/optimality_gap", "gridworld/score/heldout_007"} <= keys
+    assert {"gridworld/iqm", "gridworld/iqm_ci_low", "gridworld/optimality_gap", "gridworld/score/heldout_018"} <= keys
     assert "gridworld/score/dense" not in keys  # not normalisable: no value to log
     assert all(np.isfinite(v) for _, v, _ in rows)
     curve_steps = sorted(s for k, _, s in rows if k == "gridworld/curve/dense")

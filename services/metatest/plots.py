@@ -1,0 +1,78 @@
+"""The figures of a suite result."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from services.baseline_cache import as_array
+
+
+def write_plots(result: dict, directory: str | Path) -> list[Path]:
+    """curves.png (mean learning curve per environment), scores.png (the distribution of
+    per-environment scores, with the 75 % line) and, when there is one, profile.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    suite, method = result["suite"], result["method"]
+    out = []
+
+    names = list(result["envs"])[:16]  # a readable page; the JSON holds every curve
+    cols = min(4, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    for ax, name in zip(axes.ravel(), names):
+        e = result["envs"][name]
+        ax.plot(e["curve_updates"], as_array(e["curve"]), marker=".")
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    fig.suptitle(f"{suite}: training-episode return vs agent updates ({method})", fontsize=10)
+    fig.tight_layout()
+    out.append(directory / f"{suite}_curves.png")
+    fig.savefig(out[-1], dpi=90)
+    plt.close(fig)
+
+    means = {n: float(np.mean(as_array(e["normalized"]))) for n, e in result["envs"].items()}
+    finite = {n: m for n, m in means.items() if math.isfinite(m)}
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
+    vals = np.array(sorted(finite.values()))
+    if vals.size:
+        a1.hist(vals, bins=min(30, max(5, vals.size // 2)), color="tab:blue", alpha=0.8)
+        a2.bar(np.arange(vals.size), vals, color=np.where(vals < 0.75, "tab:red", "tab:blue"))
+    for ax in (a1, a2):
+        ax.axvline(0.75, color="k", ls="--", lw=1) if ax is a1 else ax.axhline(0.75, color="k", ls="--", lw=1)
+    a1.set_xlabel("score (mean over seeds)")
+    a1.set_ylabel("environments")
+    a2.set_xlabel("environments, sorted")
+    a2.set_ylabel("score")
+    title = f"{suite} score distribution ({method})"
+    if "fraction_below_75" in result and result["fraction_below_75"]["fraction"] is not None:
+        title += f": {result['fraction_below_75']['fraction']:.0%} of levels under 75% of A2C"
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out.append(directory / f"{suite}_scores.png")
+    fig.savefig(out[-1], dpi=90)
+    plt.close(fig)
+
+    prof = result.get("performance_profile")
+    if prof:
+        fig, ax = plt.subplots(figsize=(4.5, 3.2))
+        taus, p, ci = np.array(prof["taus"]), as_array(prof["profile"]), np.array(prof["ci"], np.float64)
+        ax.plot(taus, p)
+        ax.fill_between(taus, ci[0], ci[1], alpha=0.3)
+        ax.set_xlabel("score τ")
+        ax.set_ylabel("fraction of runs > τ")
+        ax.set_title(f"{suite} performance profile ({method})", fontsize=10)
+        fig.tight_layout()
+        out.append(directory / f"{suite}_profile.png")
+        fig.savefig(out[-1], dpi=90)
+        plt.close(fig)
+    return out

@@ -1,0 +1,76 @@
+"""A meta-test's MLflow run: its metrics and artifacts."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from services.baseline_cache import as_array
+
+# -- MLflow -----------------------------------------------------------------------------------
+
+
+def mlflow_metrics(results: dict[str, dict]) -> list[tuple[str, float, int]]:
+    """``(key, value, step)`` rows: aggregates with CI bounds, each environment's mean score,
+    and each learning curve with the agent update as its step."""
+    rows = []
+    for suite, r in results.items():
+        agg = r["aggregate"]
+        for k in ("iqm", "mean", "median", "optimality_gap"):
+            rows.append((f"{suite}/{k}", agg[k], 0))
+            if agg.get(k + "_ci"):
+                rows += [(f"{suite}/{k}_ci_low", agg[k + "_ci"][0], 0), (f"{suite}/{k}_ci_high", agg[k + "_ci"][1], 0)]
+        if "fraction_below_75" in r:
+            rows.append((f"{suite}/fraction_below_75", r["fraction_below_75"]["fraction"], 0))
+        for name, e in r["envs"].items():
+            norm = as_array(e["normalized"])
+            rows.append((f"{suite}/score/{name}", float(np.mean(norm)), 0))
+            for step, v in zip(e["curve_updates"], e["curve"]):
+                rows.append((f"{suite}/curve/{name}", v, int(step)))
+    return [(k, float(v), s) for k, v, s in rows if v is not None and math.isfinite(v)]
+
+
+def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment: str, run_name: str,
+                     params: dict, tags: dict) -> str:
+    """A child run of ``parent_run_id`` (in its experiment) when that run exists, else a run
+    of its own in ``experiment``."""
+    from mlflow.entities import Param, RunTag
+
+    from services import paths, tracking
+
+    tags = dict(tags)
+    exp_id = None
+    if parent_run_id:
+        try:
+            exp_id = client.get_run(parent_run_id).info.experiment_id
+            tags["mlflow.parentRunId"] = parent_run_id
+        except Exception:
+            exp_id = None  # a checkpoint whose run is in another store: a run of its own
+    if exp_id is None:
+        # As `groove train` does: a sqlite store keeps artifacts next to its database.
+        db = paths.sqlite_path(uri)
+        location = (db.parent / "mlartifacts" / experiment).as_uri() if db is not None else None
+        exp_id = tracking.experiment_id(client, experiment, location)
+    run = client.create_run(exp_id, tags=tags, run_name=run_name)
+    items = [Param(k, str(v)) for k, v in params.items()]
+    for i in range(0, len(items), tracking.MAX_PARAMS):
+        client.log_batch(run.info.run_id, params=items[i : i + tracking.MAX_PARAMS])
+    client.log_batch(run.info.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+    return run.info.run_id
+
+
+def log_results(client, run_id: str, results: dict[str, dict], files: list[Path]) -> None:
+    import time
+
+    from mlflow.entities import Metric
+
+    from services import tracking
+
+    ts = int(time.time() * 1000)
+    rows = [Metric(k, v, ts, s) for k, v, s in mlflow_metrics(results)]
+    for i in range(0, len(rows), tracking.MAX_BATCH):
+        client.log_batch(run_id, metrics=rows[i : i + tracking.MAX_BATCH])
+    for f in files:
+        client.log_artifact(run_id, str(f), "metatest")
