@@ -2,6 +2,7 @@
 
     python benchmarks/meta_step.py [--lifetimes 16] [--envs 16] [--lifetime 250]
                                    [--steps 30] [--cells gru,lstm] [--scores uniform,algorithmic_regret]
+                                   [--antagonist-seeds N]
 
 The default configuration is the one the public implementation was measured at on this
 CPU (16 lifetimes × 16 envs, lifetime 250 updates, K = 5, 20-step rollouts, 256 units):
@@ -34,7 +35,7 @@ from env_throughput import emit  # noqa: E402
 from groove_core.envs.levels import LevelDistribution  # noqa: E402
 from groove_core.lpg.meta import MetaConfig  # noqa: E402
 from groove_core.lpg.rule import LPGRule  # noqa: E402
-from groove_core.metatrain import CurriculumConfig, MetaTrainConfig, MetaTrainer  # noqa: E402
+from groove_core.metatrain import AntagonistConfig, CurriculumConfig, MetaTrainConfig, MetaTrainer  # noqa: E402
 
 REFERENCE_S = {"uniform": 3.36, "algorithmic_regret": 34.6}
 
@@ -46,6 +47,8 @@ def measure(cell: str, score: str, args) -> None:
         lpg=LPGRule(hidden=args.hidden, cell=cell),
         levels=LevelDistribution(lifetime_range=(args.lifetime, args.lifetime)),
         curriculum=CurriculumConfig(score=score, capacity=4000),
+        antagonist=AntagonistConfig() if args.antagonist_seeds is None else AntagonistConfig(
+            seeds=args.antagonist_seeds, max_seeds=args.antagonist_seeds),
         # The reference tracks no A2C-normalised return under uniform scoring; neither do we here.
         track_normalized_return=False,
     )
@@ -67,7 +70,7 @@ def measure(cell: str, score: str, args) -> None:
         state, _ = trainer.step(state)
     jax.block_until_ready(state.eta)
     step_s = (time.perf_counter() - t) / args.steps
-    conf = dict(cell=cell, score=score, lifetimes=args.lifetimes, envs=args.envs, lifetime=args.lifetime,
+    conf = dict(cell=cell, score=score, antagonist_seeds=cfg.antagonist.seeds, lifetimes=args.lifetimes, envs=args.envs, lifetime=args.lifetime,
                 hidden=args.hidden, K=cfg.meta.num_inner_updates, T=cfg.meta.rollout_len, steps=args.steps)
     emit("meta_init_s", init_s, "s", **conf)
     emit("meta_step_compile_s", compile_s, "s", **conf)
@@ -88,6 +91,9 @@ def main():
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--cells", default="gru,lstm")
     p.add_argument("--scores", default="uniform,algorithmic_regret")
+    p.add_argument("--antagonist-seeds", type=int, default=None,
+                   help="A2C seeds per level, never more on replay (default: the config's 2, +1 per replay "
+                        "up to 8; 1 and no more was the behaviour before)")
     args = p.parse_args()
     for cell in args.cells.split(","):
         for score in args.scores.split(","):

@@ -58,7 +58,7 @@ def run_arm(arm: str, out: pathlib.Path, steps: int, validate_every: int) -> Non
     from groove_core.metatrain import MetaTrainer
 
     d = out / arm
-    if (d / "done.json").exists():
+    if (d / "done.json").exists() and (d / "final.pkl").exists():  # the pickles are not committed
         return
     d.mkdir(parents=True, exist_ok=True)
     trainer = MetaTrainer(job_for(arm, steps).global_core())

@@ -54,7 +54,13 @@ class CurriculumConfig:
     # lifetimes (with fewer, replays could not all be distinct from the levels in flight).
     min_fill: float | None = None
     prioritisation: str = "rank"
-    temperature: float = 0.1
+    # β of the rank prioritisation, P_S ∝ rank^(−1/β). Not PLR's Procgen 0.1: measured on a
+    # cpu-preset run (docs/results.md, "Curriculum defaults"), rank^(−10) puts the replay
+    # mass on the top few levels, which are then in flight and excluded, and what is left is
+    # so small that the staleness term decides (1/Σp² ≈ 113 of 162 candidates, the top level
+    # 1.8 %); β = 1 keeps a clear preference for high-regret levels among those not in flight
+    # (1/Σp² ≈ 38, the top level 10 %) without concentrating on one (β = 0.3: 37 %).
+    temperature: float = 1.0
     staleness_coef: float = 0.1
 
     def sampler(self, num_lifetimes: int = 1) -> LevelSampler:
