@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
-from groove_core.agents import distributions
+from groove_core.host_loop import ReturnTracker, train_on_host
 from groove_core.envs.base import AutoResetEnv
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
@@ -291,63 +291,31 @@ def _gym_agent(venv):
     raise ValueError(f"no default agent for observations {obs_space}; pass agent=")
 
 
+class _GymnasiumVec:
+    """A gymnasium vector env as the shared host loop steps it (`host_loop`)."""
+
+    def __init__(self, venv):
+        self.venv, self.num_envs = venv, venv.num_envs
+        self._returns = ReturnTracker(venv.num_envs)
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, _ = self.venv.step(actions)
+        done = np.logical_or(terminated, truncated)
+        return obs, np.asarray(reward, np.float32), done, self._returns.add(reward, done)
+
+
 def train_on_gymnasium(env, rule: LPGRule, eta, *, num_updates: int, seed: int = 0, num_envs: int = 16,
                        rollout_len: int = 20, agent=None, adapt_rule: bool = True) -> TrainedAgent:
     """The host loop for a gymnasium environment (see `train_agent`)."""
-    from groove_core.rollout import Rollout
+    from groove_core.evaluation.suites import curve_points
 
     venv, obs = _make_vector_env(env, num_envs, seed)
     try:
         agent = agent or _gym_agent(venv)
         rule = rule_for_agent(rule, agent) if adapt_rule else rule
-        key, k_init = jax.random.split(jax.random.PRNGKey(seed))
-        params = agent.init(k_init, jnp.asarray(obs))
-        opt_state = rule.init(params)
-
-        @jax.jit
-        def act(params, key, obs):
-            key, k = jax.random.split(key)
-            logits = agent.apply(params, obs).logits
-            return (key, *distributions.sample(k, logits))
-
-        update = jax.jit(lambda k, p, o, r, eta: rule.update(k, agent, p, o, r, eta))
-        returns = np.zeros(num_envs)
-        finished: list[float] = []
-        ended_sum, ended_count = np.zeros(num_updates), np.zeros(num_updates)
-        for u in range(num_updates):
-            cols = {"obs": [], "actions": [], "rewards": [], "dones": [], "log_probs": [], "ep": []}
-            for _ in range(rollout_len):
-                key, action, log_prob = act(params, key, jnp.asarray(obs))
-                action = np.asarray(action)
-                nxt, reward, terminated, truncated, _ = venv.step(action)
-                done = np.logical_or(terminated, truncated)
-                returns += reward
-                cols["obs"].append(obs)
-                cols["actions"].append(action)
-                cols["rewards"].append(np.asarray(reward, np.float32))
-                cols["dones"].append(done)
-                cols["log_probs"].append(np.asarray(log_prob))
-                cols["ep"].append(np.where(done, returns, 0.0).astype(np.float32))
-                finished.extend(returns[done].tolist())
-                ended_sum[u] += returns[done].sum()
-                ended_count[u] += done.sum()
-                returns[done] = 0.0
-                obs = nxt
-            rollout = Rollout(
-                obs=jnp.asarray(np.stack(cols["obs"] + [obs])),
-                actions=jnp.asarray(np.stack(cols["actions"]), jnp.int32),
-                rewards=jnp.asarray(np.stack(cols["rewards"])),
-                dones=jnp.asarray(np.stack(cols["dones"])),
-                log_probs=jnp.asarray(np.stack(cols["log_probs"])),
-                episode_returns=jnp.asarray(np.stack(cols["ep"])),
-            )
-            key, k_update = jax.random.split(key)
-            params, opt_state, _ = update(k_update, params, opt_state, rollout, eta)
+        out = train_on_host(_GymnasiumVec(venv), obs, agent, rule, eta, jax.random.PRNGKey(seed),
+                            num_updates=num_updates, rollout_len=rollout_len)
     finally:
         venv.close()
-    from groove_core.evaluation.suites import curve_points
-
-    with np.errstate(invalid="ignore"):
-        per_update = np.where(ended_count > 0, ended_sum / ended_count, np.nan)
-    return TrainedAgent(agent, params, float("nan"), np.asarray(finished, np.float32),
-                        curve_points(per_update, min(20, num_updates)))
+    return TrainedAgent(agent, out["agent_params"], float("nan"), out["returns"],
+                        curve_points(out["curve"], min(20, num_updates)))

@@ -17,14 +17,12 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from ale_py import roms
 from ale_py.vector_env import AtariVectorEnv
 from gymnasium.vector import AutoresetMode
 
-from groove_core.agents import distributions
-from groove_core.rollout import Rollout
+from groove_core.host_loop import ReturnTracker, train_on_host
 
 STICKY_ACTION_PROB = 0.25
 FRAMESKIP = 4
@@ -84,13 +82,13 @@ class AtariVecEnv:
         self.num_actions = int(self._env.single_action_space.n)
         self.observation_shape = OBSERVATION_SHAPE
         self.observation_dtype = np.uint8
-        self._returns = np.zeros(num_envs, np.float64)
+        self._returns = ReturnTracker(num_envs)
         self.last_info: dict[str, np.ndarray] = {}
 
     def reset(self) -> np.ndarray:
         """Start every sub-environment afresh: obs uint8 [E, 84, 84, 4]."""
         obs, self.last_info = self._env.reset(seed=self.seed)
-        self._returns[:] = 0.0
+        self._returns.reset()
         return _channel_last(obs)
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -105,10 +103,7 @@ class AtariVecEnv:
         actions = np.asarray(actions, np.int32).reshape(self.num_envs)
         obs, reward, terminated, truncated, self.last_info = self._env.step(actions)
         done = np.logical_or(terminated, truncated)
-        self._returns += reward
-        finished = np.where(done, self._returns, np.nan).astype(np.float32)
-        self._returns[done] = 0.0
-        return _channel_last(obs), reward.astype(np.float32), done, finished
+        return _channel_last(obs), reward.astype(np.float32), done, self._returns.add(reward, done)
 
     def close(self):
         self._env.close()
@@ -149,63 +144,12 @@ def train_on_atari(
     update (NaN where none did); ``env_steps`` (agent steps; frames are 4×), ``agent_params``,
     ``metrics`` (the last update's) and ``steps_per_second`` (wall clock, compile included).
     """
-    key = jax.random.key(seed)
-    key, k_init = jax.random.split(key)
     env = AtariVecEnv(game, num_envs, seed, **(env_options or {}))
     start = time.perf_counter()
     try:
-        obs = env.reset()
-        agent_params = agent.init(k_init, jnp.asarray(obs))
-        opt_state = rule.init(agent_params)
-
-        @jax.jit
-        def act(agent_params, key, obs):
-            key, k_act = jax.random.split(key)
-            logits = agent.apply(agent_params, obs).logits  # [E, A]
-            return (key, *distributions.sample(k_act, logits))
-
-        @jax.jit
-        def update(key, agent_params, opt_state, rollout, meta_params):
-            return rule.update(key, agent, agent_params, opt_state, rollout, meta_params)
-
-        obs_buf = np.zeros((rollout_len + 1, num_envs) + OBSERVATION_SHAPE, np.uint8)
-        actions = np.zeros((rollout_len, num_envs), np.int32)
-        rewards = np.zeros((rollout_len, num_envs), np.float32)
-        dones = np.zeros((rollout_len, num_envs), bool)
-        log_probs = np.zeros((rollout_len, num_envs), np.float32)
-        finished = np.zeros((rollout_len, num_envs), np.float32)
-        returns, curve, metrics = [], np.full(num_updates, np.nan, np.float32), {}
-        for u in range(num_updates):
-            for t in range(rollout_len):
-                obs_buf[t] = obs
-                key, action, log_prob = act(agent_params, key, obs)
-                actions[t], log_probs[t] = np.asarray(action), np.asarray(log_prob)
-                obs, rewards[t], dones[t], finished[t] = env.step(actions[t])
-            obs_buf[rollout_len] = obs
-            # Row-major over (t, env): the order in which episodes finished.
-            ended = finished[dones]
-            returns.extend(ended.tolist())
-            if ended.size:
-                curve[u] = ended.mean()
-            rollout = Rollout(
-                obs=jnp.asarray(obs_buf),
-                actions=jnp.asarray(actions),
-                rewards=jnp.asarray(np.clip(rewards, -1.0, 1.0)),
-                dones=jnp.asarray(dones),
-                log_probs=jnp.asarray(log_probs),
-                episode_returns=jnp.asarray(np.where(dones, finished, 0.0)),
-            )
-            key, k_update = jax.random.split(key)
-            agent_params, opt_state, metrics = update(k_update, agent_params, opt_state, rollout, meta_params)
-        jax.block_until_ready(agent_params)
+        out = train_on_host(env, env.reset(), agent, rule, meta_params, jax.random.key(seed), num_updates=num_updates,
+                            rollout_len=rollout_len, reward_transform=lambda r: np.clip(r, -1.0, 1.0))
     finally:
         env.close()
     env_steps = num_updates * rollout_len * num_envs
-    return {
-        "returns": np.asarray(returns, np.float32),
-        "curve": curve,
-        "env_steps": env_steps,
-        "agent_params": agent_params,
-        "metrics": jax.device_get(metrics),
-        "steps_per_second": env_steps / (time.perf_counter() - start),
-    }
+    return {**out, "env_steps": env_steps, "steps_per_second": env_steps / (time.perf_counter() - start)}

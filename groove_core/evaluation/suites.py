@@ -139,7 +139,8 @@ class Suite:
         out: list[str] = []
         for name in names:
             for n in groups.get(name, (name,)):
-                if n not in known and not (self.name == "gridworld" and (_is_layout(n) or n in HANDCRAFTED or n.startswith("validation_") and _set_index(n))):
+                if n not in known and not (self.name == "gridworld" and (_is_layout(n) or n in HANDCRAFTED or n.startswith("validation_") and _set_index(n)
+                                                   or n.startswith("maze_") and n[5:].isdigit())):
                     raise ValueError(f"unknown {self.name} environment {n!r}; {self._choices(known)}")
                 if n not in out:
                     out.append(n)
@@ -204,6 +205,10 @@ def validation_name(i: int) -> str:
     return f"validation_{i:03d}"
 
 
+def maze_name(i: int) -> str:
+    return f"maze_{i:03d}"
+
+
 LEVEL_SETS = {"heldout": HELDOUT_SEED, "validation": VALIDATION_SEED}
 
 
@@ -226,6 +231,10 @@ def gridworld_level(name: str, dist: LevelDistribution | None = None):
     """The `Level` of a Grid-World suite name: ``heldout_NNN`` / ``validation_NNN`` from
     ``dist`` (default `HELDOUT_DIST`, the public code's) under the set's own seed;
     ``NAME@LAYOUT`` a handcrafted level at a layout seed (a plain name is layout 0)."""
+    if name.startswith("maze_") and name[5:].isdigit():
+        from groove_core.envs.mazes import maze_level
+
+        return maze_level(int(name[5:]))
     found = _set_index(name)
     if found is not None:
         which, i = found
