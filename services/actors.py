@@ -155,6 +155,12 @@ class LevelBufferWorker:
         pool = sc.RayPool(cfg, scorers, scorer_cpus) if scorers else sc.LocalPool(cfg)
         self.book = sc.ScoreBook(self.curriculum, pool)
         self.buffer = None
+        # The antagonist refresh of the last hand-out, not yet handed to the book: it runs
+        # in a follow-up call this actor makes to itself, after the reply that the
+        # coordinator waits for, so prune, cache updates and the scorer job's submission
+        # stay off the step's critical path. Every method applies it first, so nothing
+        # ever reads the cache without it.
+        self._deferred: tuple | None = None
 
     def ready(self) -> bool:
         return True
@@ -163,11 +169,27 @@ class LevelBufferWorker:
         return os.getpid()
 
     def set_state(self, buffer, cache) -> None:
+        self._deferred = None  # refreshes in flight are dropped with the old state
         self.buffer = jax.device_put(buffer)
         self.book.reset(jax.device_put(cache))
 
     def get_state(self):
+        self.flush()
         return jax.device_get((self.buffer, self.book.cache()))
+
+    def flush(self) -> None:
+        """Hand the deferred antagonist refresh to the book (idempotent)."""
+        if self._deferred is not None:
+            deferred, self._deferred = self._deferred, None
+            self.book.refresh(*deferred)
+
+    def _flush_later(self) -> None:
+        try:
+            import ray
+
+            ray.get_runtime_context().current_actor.flush.remote()  # queued behind this call
+        except Exception:  # not an actor (in-process use): now
+            self.flush()
 
     def restore(self, saved, live_ids, live_levels, next_id: int, key) -> None:
         """Start again from a checkpoint's ``saved = (buffer, cache)``, with the in-flight
@@ -192,6 +214,7 @@ class LevelBufferWorker:
         ``(restarts, report)``: the `Restarts` for the learners (None when no row
         restarts), and the ended rows' ``metrics``, the buffer's and the scorers'
         ``stats``, the count of ``evaluated`` rows and the ``next_id`` of a fresh level."""
+        self.flush()
         ended = merge_ended(parts, lost_rows, jax.tree.map(lambda a: a[0], self.buffer.levels))
         report = {"metrics": {}, "evaluated": 0}
         restarts = None
@@ -199,16 +222,19 @@ class LevelBufferWorker:
             ids = np.asarray(ended.level_ids)[np.asarray(ended.report)]
             self.book.lookup(ids)  # waits for any of their scores still being trained
             self.buffer, restarts, outcome = self.curriculum.phase(self.buffer, self.book.current(), ended, key)
-            self.book.refresh(antagonist_key, self.curriculum.keep_ids(self.buffer), restarts, outcome["replayed"])
+            self._deferred = (antagonist_key, self.curriculum.keep_ids(self.buffer), jax.device_get(restarts),
+                              outcome["replayed"])
             report["metrics"] = step_metrics.ended(ended, outcome, self.curriculum.needs_antagonist)
             report["evaluated"] = int(np.asarray(ended.evaluated).sum())
             restarts = jax.device_get(restarts)
         report["stats"] = self.stats()
         report["next_id"] = int(self.buffer.next_id)
+        if self._deferred is not None:
+            self._flush_later()
         return restarts, report
 
     def stats(self) -> dict:
-        out = step_metrics.buffer(self.buffer)
+        out = step_metrics.buffer(self.buffer)  # the buffer itself is never deferred
         out["scorer/waits"] = self.book.waits
         out["scorer/wait_s"] = self.book.wait_s
         out["scorer/in_flight"] = self.book.in_flight
