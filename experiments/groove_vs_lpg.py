@@ -72,7 +72,20 @@ def train(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
         code = subprocess.call([sys.executable, "-m", "services.cli", *argv], stdout=log, stderr=subprocess.STDOUT)
     if code != 0:
         raise SystemExit(f"{arm}-{seed}: groove train exited {code}; see {d / 'train.log'}")
+    (d / "curves.json").write_text(json.dumps(curves(out, ckpt)))
     (d / "trained.json").write_text(json.dumps({"arm": arm, "seed": seed}))
+
+
+def curves(out: pathlib.Path, ckpt: pathlib.Path) -> dict:
+    """The run's meta-gradient norms and validation IQMs by step, from its MLflow run (kept
+    beside the results, so a campaign's summary needs neither the store nor checkpoints)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{out.resolve() / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("groove-vs-lpg")
+    (run,) = client.search_runs(exp.experiment_id, f"tags.`groove.checkpoint_dir` = '{ckpt.resolve()}'")
+    hist = lambda k: sorted((m.step, m.value) for m in client.get_metric_history(run.info.run_id, k))  # noqa: E731
+    return {"run_id": run.info.run_id, "grad_norm": hist("meta/grad_norm"), "validation_iqm": hist("validation/gridworld_iqm")}
 
 
 def requests(job, plan: dict) -> dict:
@@ -126,22 +139,13 @@ def task_scores(result: dict) -> dict[str, float]:
 
 def collapses(out: pathlib.Path, arm: str, seeds: list[int]) -> int:
     """Runs whose meta-gradient norm exceeded 100 and whose validation IQM then fell by > 0.2."""
-    from mlflow import MlflowClient
-
-    client = MlflowClient(f"sqlite:///{out.resolve() / 'mlflow.db'}")
     n = 0
     for seed in seeds:
-        tag = str(run_dir(out, arm, seed).resolve() / "ckpt")
-        runs = client.search_runs(client.get_experiment_by_name("groove-vs-lpg").experiment_id,
-                                  f"tags.`groove.checkpoint_dir` = '{tag}'")
-        if not runs:
-            continue
-        rid = runs[0].info.run_id
-        big = [m.step for m in client.get_metric_history(rid, "meta/grad_norm") if m.value > 100]
-        val = sorted((m.step, m.value) for m in client.get_metric_history(rid, "validation/gridworld_iqm"))
+        c = json.loads((run_dir(out, arm, seed) / "curves.json").read_text())
+        big = [s for s, v in c["grad_norm"] if v > 100]
         if big:
-            before = [v for s, v in val if s <= big[0]]
-            after = [v for s, v in val if s > big[0]]
+            before = [v for s, v in c["validation_iqm"] if s <= big[0]]
+            after = [v for s, v in c["validation_iqm"] if s > big[0]]
             if before and after and max(before) - min(after) > 0.2:
                 n += 1
     return n
@@ -215,6 +219,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / ".gitignore").write_text(GITIGNORE)
     os.environ.setdefault("GROOVE_HOME", str(out.resolve() / "home"))
     plan = TINY if args.tiny else FULL
     arms = {a.split(":")[0]: int(a.split(":")[1]) for a in args.arms.split(",")}
@@ -228,6 +233,12 @@ def main(argv=None) -> None:
     figures(report, out)
     print(json.dumps({a: {s: report["arms"][a][s]["iqm"] for s in ("heldout", "handcrafted", "mazes", "minatar")}
                       for a in arms}))
+
+
+# What a campaign directory commits: per run its results and curves, and the summary. The
+# checkpoints and the MLflow store stay local; the A2C normalisers (small, costly) are kept (`.gitignore` beside them):
+# a finished run is skipped on its committed results alone.
+GITIGNORE = "runs/*/ckpt/\nruns/*/train.log\nmlflow.db\nmlartifacts/\nhome/\nbaselines/\n"
 
 
 if __name__ == "__main__":
