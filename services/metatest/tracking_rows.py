@@ -12,6 +12,12 @@ from services.baseline_cache import as_array
 # -- MLflow -----------------------------------------------------------------------------------
 
 
+def metric_name(env: str) -> str:
+    """An environment's name as MLflow allows it in a metric key (no ``@``: a handcrafted
+    level's layout ``dense@2`` logs as ``dense_layout2``)."""
+    return env.replace("@", "_layout")
+
+
 def mlflow_metrics(results: dict[str, dict]) -> list[tuple[str, float, int]]:
     """``(key, value, step)`` rows: aggregates with CI bounds, each environment's mean score,
     and each learning curve with the agent update as its step."""
@@ -26,9 +32,9 @@ def mlflow_metrics(results: dict[str, dict]) -> list[tuple[str, float, int]]:
             rows.append((f"{suite}/fraction_below_75", r["fraction_below_75"]["fraction"], 0))
         for name, e in r["envs"].items():
             norm = as_array(e["normalized"])
-            rows.append((f"{suite}/score/{name}", float(np.mean(norm)), 0))
+            rows.append((f"{suite}/score/{metric_name(name)}", float(np.mean(norm)), 0))
             for step, v in zip(e["curve_updates"], e["curve"]):
-                rows.append((f"{suite}/curve/{name}", v, int(step)))
+                rows.append((f"{suite}/curve/{metric_name(name)}", v, int(step)))
     return [(k, float(v), s) for k, v, s in rows if v is not None and math.isfinite(v)]
 
 

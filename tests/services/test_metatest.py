@@ -170,6 +170,20 @@ def test_table_and_plots(gridworld, tmp_path):
         assert Image.open(f).size[0] > 100
 
 
+def test_layout_names_are_valid_mlflow_metric_keys(gridworld, tmp_path):
+    """A handcrafted layout (``dense@2``) logs to a real store (MLflow refuses ``@``)."""
+    from services.metatest.tracking_rows import metric_name
+
+    assert metric_name("dense@2") == "dense_layout2" and metric_name("heldout_001") == "heldout_001"
+    _, r = gridworld
+    renamed = {**r, "envs": {("dense@2" if k == "heldout_018" else k): v for k, v in r["envs"].items()}}
+    uri = paths.sqlite_uri(tmp_path / "m.db")
+    client = tracking.connect(uri)
+    run_id = tracking.start_run(client, "layouts", "t", {}, {}, (tmp_path / "art").as_uri())
+    metatest.log_results(client, run_id, {"gridworld": renamed}, [])
+    assert "gridworld/score/dense_layout2" in client.get_run(run_id).data.metrics
+
+
 def test_mlflow_rows(gridworld):
     _, r = gridworld
     rows = metatest.mlflow_metrics({"gridworld": r})
