@@ -73,7 +73,16 @@ def train(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     if code != 0:
         raise SystemExit(f"{arm}-{seed}: groove train exited {code}; see {d / 'train.log'}")
     (d / "curves.json").write_text(json.dumps(curves(out, ckpt)))
-    (d / "trained.json").write_text(json.dumps({"arm": arm, "seed": seed}))
+    (d / "trained.json").write_text(json.dumps({"arm": arm, "seed": seed, "commit": _commit()}))
+
+
+def _commit() -> str:
+    """The code a run was trained with: a campaign must not mix runs of different code."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=pathlib.Path(__file__).parent).stdout.strip()
+    except OSError:
+        return "unknown"
 
 
 def curves(out: pathlib.Path, ckpt: pathlib.Path) -> dict:
@@ -125,6 +134,7 @@ def evaluate(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
         result = metatest.run_metatest([reqs[name]], source.rule, source.eta, metatest.InProcessExecutor(), cache,
                                        reps=500)[reqs[name].suite]
         result["selected_step"] = source.step
+        result["commit"] = _commit()
         metatest.write_json(d / f"{name}.json", result)
 
 
