@@ -172,7 +172,7 @@ class MetaTrainer:
         """The run's state at step 0, its antagonist cache still empty. Traceable, so
         `jax.eval_shape` of it is a run's checkpoint structure."""
         cfg = self.cfg
-        k_eta, k_levels, k_life, _, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 5)
+        k_eta, k_levels, k_life, _, key = self._init_keys()
         eta = init_lpg(k_eta, self.rule)
         buffer, cache, levels, ids = self.curriculum.init(k_levels, self.generate(jax.random.PRNGKey(0)))
         lifetimes = lt.init(k_life, levels, ids, self.env, self.agent, self.rule, cfg.meta, cfg.stagger)
@@ -181,6 +181,10 @@ class MetaTrainer:
             key=key, step=jnp.int32(0), skipped_steps=jnp.int32(0), lifetimes_ended=jnp.int32(0),
         )
 
+    def _init_keys(self):
+        """``(η, first levels, first agents, first antagonists, the run's key)``."""
+        return jax.random.split(jax.random.PRNGKey(self.cfg.seed), 5)
+
     def abstract_state(self) -> MetaTrainState:
         """Shapes and dtypes of this configuration's `MetaTrainState`, computing nothing."""
         return jax.eval_shape(self.initial_state)
@@ -188,7 +192,7 @@ class MetaTrainer:
     def init(self) -> MetaTrainState:
         """`initial_state` with the antagonists of the first levels trained and cached."""
         state = self.initial_state()
-        k_ant = jax.random.split(jax.random.PRNGKey(self.cfg.seed), 5)[3]
+        k_ant = self._init_keys()[3]
         life = state.lifetimes
         first = lt.Restarts(rows=jnp.arange(life.size), valid=jnp.ones(life.size, bool), levels=life.levels,
                             level_ids=life.level_ids, key=k_ant)
