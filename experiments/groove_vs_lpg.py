@@ -76,13 +76,22 @@ def train(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     (d / "trained.json").write_text(json.dumps({"arm": arm, "seed": seed, "commit": _commit()}))
 
 
+_COMMIT: list[str] = []
+
+
 def _commit() -> str:
-    """The code a run was trained with: a campaign must not mix runs of different code."""
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=pathlib.Path(__file__).parent).stdout.strip()
-    except OSError:
-        return "unknown"
+    """The code the campaign runs (HEAD when it started, with ``+dirty`` for uncommitted
+    changes): a campaign must not mix runs of different code."""
+    if not _COMMIT:
+        here = pathlib.Path(__file__).parent
+        try:
+            head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=here).stdout.strip()
+            dirty = subprocess.run(["git", "status", "--porcelain", "--", "groove_core", "services"],
+                                   capture_output=True, text=True, cwd=here).stdout.strip()
+            _COMMIT.append(head + ("+dirty" if dirty else ""))
+        except OSError:
+            _COMMIT.append("unknown")
+    return _COMMIT[0]
 
 
 def curves(out: pathlib.Path, ckpt: pathlib.Path) -> dict:
@@ -232,6 +241,7 @@ def main(argv=None) -> None:
     (out / ".gitignore").write_text(GITIGNORE)
     os.environ.setdefault("GROOVE_HOME", str(out.resolve() / "home"))
     plan = TINY if args.tiny else FULL
+    _commit()  # fixed now: later edits to the checkout must not relabel this campaign's runs
     arms = {a.split(":")[0]: int(a.split(":")[1]) for a in args.arms.split(",")}
     for arm, n in arms.items():
         for seed in range(n):
