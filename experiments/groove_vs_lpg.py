@@ -83,7 +83,7 @@ def _commit() -> str:
     """The code the campaign runs (HEAD when it started, with ``+dirty`` for uncommitted
     changes): a campaign must not mix runs of different code."""
     if not _COMMIT:
-        here = pathlib.Path(__file__).parent
+        here = pathlib.Path(__file__).resolve().parents[1]  # the repository
         try:
             head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=here).stdout.strip()
             dirty = subprocess.run(["git", "status", "--porcelain", "--", "groove_core", "services"],
