@@ -192,8 +192,11 @@ def summarise(out: pathlib.Path, arms: dict[str, int]) -> dict:
                 "frac_below_75": float((per_task < 0.75).mean()) if per_task.size else float("nan"),
                 "tasks": int(keep.sum()), "dropped_tasks": int((~keep).sum()), "runs": len(seeds),
             }
+            if name == "heldout":
+                entry["heldout_matrix"] = m.tolist()  # runs × levels, for the distribution figure
             if name == "minatar":
-                entry[name]["per_game"] = {t: {"mean": float(np.nanmean(m[:, i])), "runs": m[:, i].tolist()}
+                entry[name]["per_game"] = {t: {"mean": float(np.nanmean(m[:, i])) if np.isfinite(m[:, i]).any()
+                                               else float("nan"), "runs": m[:, i].tolist()}
                                            for i, t in enumerate(tasks)}
         entry["collapses"] = collapses(out, arm, seeds)
         report["arms"][arm] = entry
@@ -222,9 +225,53 @@ def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
         ax.axhline(1.0 if metric == "iqm" else 0.0, color="grey", lw=0.8, ls="--")
         ax.set_title(title)
     axes[0].legend(fontsize=8)
+    files += _save(fig, out / "groove_vs_lpg_aggregates")
+
+    # The paper's Figure 5: the distribution of A2C-normalised scores on the held-out set,
+    # the fraction of (run, task) scores above τ, with 95 % stratified-bootstrap bands.
+    from groove_core.evaluation import stats
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    taus = np.linspace(0.0, 1.5, 61)
+    for arm in arms:
+        m = np.asarray(report["arms"][arm]["heldout_matrix"], np.float64)
+        profile, ci = stats.performance_profile(m, taus, reps=1000)
+        line, = ax.plot(taus, profile, label=LABELS[arm])
+        ax.fill_between(taus, ci[0], ci[1], color=line.get_color(), alpha=0.3, lw=0)
+    ax.axvline(1.0, color="grey", lw=0.8, ls="--")
+    ax.text(1.01, 0.95, "A2C = 1", color="grey", fontsize=8, va="top")
+    ax.set_xlabel("A2C-normalised score τ")
+    ax.set_ylabel("fraction of scores > τ")
+    ax.set_title("Held-out levels")
+    ax.legend(fontsize=8)
+    files += _save(fig, out / "groove_vs_lpg_heldout_distribution")
+
+    games = list(report["arms"][arms[0]]["minatar"]["per_game"])
+    fig, ax = plt.subplots(figsize=(6.5, 3.4))
+    width = 0.8 / len(arms)
+    for j, arm in enumerate(arms):
+        per = report["arms"][arm]["minatar"]["per_game"]
+        x = np.arange(len(games)) + (j - (len(arms) - 1) / 2) * width
+        ax.bar(x, [per[g]["mean"] for g in games], width, label=LABELS[arm])
+        for xi, g in zip(x, games):
+            ax.plot([xi] * len(per[g]["runs"]), per[g]["runs"], "k.", ms=3)
+    ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+    ax.text(-0.45, 1.03, "A2C = 1", color="grey", fontsize=8, ha="left", va="bottom")
+    ax.set_xticks(range(len(games)), games)
+    ax.set_ylabel("A2C-normalised return (runs as dots)")
+    ax.set_title("MinAtar, 1,000 agent updates (the paper: 100k)")
+    ax.legend(fontsize=8)
+    files += _save(fig, out / "groove_vs_lpg_minatar")
+    return files
+
+
+def _save(fig, stem: pathlib.Path) -> list[pathlib.Path]:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
+    files = []
     for ext in ("png", "svg"):
-        files.append(out / f"groove_vs_lpg_aggregates.{ext}")
+        files.append(stem.with_suffix(f".{ext}"))
         fig.savefig(files[-1], dpi=150)
     plt.close(fig)
     return files
