@@ -1,0 +1,55 @@
+"""The curriculum phase's antagonist rule: a fresh level gets `seeds` runs, each replay
+one more, never beyond `max_seeds`; and the cache's running mean is over all of them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from groove_core import lifetimes as lt
+from groove_core.metatrain import AntagonistConfig, trainer_for
+from services import config
+
+
+@pytest.fixture(scope="module")
+def curriculum():
+    cfg = dataclasses.replace(config.resolve("smoke").global_core(), antagonist=AntagonistConfig(seeds=2, max_seeds=3))
+    return trainer_for(cfg).curriculum
+
+
+def _handout(curriculum, ids, key=0):
+    levels = jax.vmap(curriculum.generate)(jax.random.split(jax.random.PRNGKey(key), len(ids)))
+    return lt.Restarts(rows=jnp.arange(len(ids), dtype=jnp.int32), valid=jnp.ones(len(ids), bool), levels=levels,
+                       level_ids=jnp.asarray(ids, jnp.int32), key=jax.random.PRNGKey(key))
+
+
+def test_seeds_to_train_fresh_replayed_and_capped(curriculum):
+    r = _handout(curriculum, [5, 6, 7, 8])
+    got = curriculum.seeds_to_train(r, np.array([False, True, True, True]), np.array([0, 2, 3, 7]))
+    assert got.tolist() == [2, 1, 0, 0]  # fresh: 2; replayed below the cap: +1; at or above: none
+    padded = r.replace(valid=jnp.array([True, False, True, True]))
+    assert curriculum.seeds_to_train(padded, np.zeros(4, bool), np.zeros(4, int)).tolist() == [2, 0, 2, 2]
+
+
+def test_replays_add_seeds_to_the_running_mean_up_to_the_cap(curriculum):
+    from groove_core.curriculum import antagonist_cache
+
+    cache = antagonist_cache.init(curriculum.cache_capacity)
+    r = _handout(curriculum, [11])
+    keep = np.array([11], np.int32)
+    counts, means = [], []
+    for i, replayed in enumerate([False, True, True, True]):
+        cache = curriculum.score_handed_out(jax.random.PRNGKey(100 + i), cache, keep, r, np.array([replayed]))
+        mean, count = curriculum.cache_lookup(cache, [11])
+        counts.append(int(count[0]))
+        means.append(float(mean[0]))
+    assert counts == [2, 3, 3, 3]
+    # The mean after the replay is the mean of the first two runs and the third.
+    first = curriculum.antagonist_returns(jax.random.PRNGKey(100), r.levels, np.array([2]))
+    third = curriculum.antagonist_returns(jax.random.PRNGKey(101), r.levels, np.array([1]))
+    assert means[1] == pytest.approx(float(np.mean([*first, *third])), rel=1e-5)
+    assert means[2] == means[1] == means[3]  # capped: nothing more trained
