@@ -305,7 +305,7 @@ def main(argv=None) -> None:
 # What a campaign directory commits: per run its results and curves, and the summary. The
 # checkpoints and the MLflow store stay local; the A2C normalisers (small, costly) are kept (`.gitignore` beside them):
 # a finished run is skipped on its committed results alone.
-GITIGNORE = "runs/*/ckpt/\nruns/*/train.log\nmlflow.db\nmlartifacts/\nhome/\n"
+GITIGNORE = "runs/*/ckpt/\nruns/*/train.log\nmlflow.db\nmlartifacts/\nhome/\n*.lock\n"
 
 
 if __name__ == "__main__":
