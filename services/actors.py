@@ -202,7 +202,8 @@ class LevelBufferWorker:
         self.set_state(buffer, cache)
         ids = np.asarray(live_ids)
         missing = self.curriculum.cache_lookup(self.book.cache(), ids)[1] == 0
-        if self.curriculum.needs_antagonist and missing.any():
+        # (No levels: every learner died too; their rows restart as lost rows and are scored then.)
+        if self.curriculum.needs_antagonist and missing.any() and live_levels is not None:
             rows = np.arange(ids.size, dtype=np.int32)
             again = lt.Restarts(rows=rows, valid=missing, levels=live_levels, level_ids=ids, key=key)
             self.book.refresh(key, self.curriculum.keep_ids(self.buffer), again, np.zeros(ids.size, bool))
