@@ -1,7 +1,7 @@
 """MinAtar meta-test games behind the common `Environment` interface, inside jit.
 
 The dynamics are gymnax's JAX port of MinAtar (Young & Tian 2019); the `minatar` package is
-the reference it is checked against (tests/core/test_minatar.py). Two things are added on
+the reference it is checked against (tests/core/envs/test_minatar.py). Two things are added on
 top of gymnax:
 
 - the running episode return, kept in the state so ``info["episode_return"]`` reports
