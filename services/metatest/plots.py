@@ -35,10 +35,7 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     fig.suptitle(f"{suite}: training-episode return vs agent updates ({method})", fontsize=10)
-    fig.tight_layout()
-    out.append(directory / f"{suite}_curves.png")
-    fig.savefig(out[-1], dpi=90)
-    plt.close(fig)
+    out.append(_save(fig, directory / f"{suite}_curves.png"))
 
     means = {n: float(np.mean(as_array(e["normalized"]))) for n, e in result["envs"].items()}
     finite = {n: m for n, m in means.items() if math.isfinite(m)}
@@ -57,10 +54,7 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     if "fraction_below_75" in result and result["fraction_below_75"]["fraction"] is not None:
         title += f": {result['fraction_below_75']['fraction']:.0%} of levels under 75% of A2C"
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    out.append(directory / f"{suite}_scores.png")
-    fig.savefig(out[-1], dpi=90)
-    plt.close(fig)
+    out.append(_save(fig, directory / f"{suite}_scores.png"))
 
     prof = result.get("performance_profile")
     if prof:
@@ -71,8 +65,15 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
         ax.set_xlabel("score τ")
         ax.set_ylabel("fraction of runs > τ")
         ax.set_title(f"{suite} performance profile ({method})", fontsize=10)
-        fig.tight_layout()
-        out.append(directory / f"{suite}_profile.png")
-        fig.savefig(out[-1], dpi=90)
-        plt.close(fig)
+        out.append(_save(fig, directory / f"{suite}_profile.png"))
     return out
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay ``fig`` out, write it to ``path``, close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
