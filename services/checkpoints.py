@@ -216,11 +216,11 @@ class Checkpointer:
         raise RuntimeFailure(f"no usable checkpoint in {self.directory} ({'; '.join(problems)})")
 
 
-def find_checkpoint_dir(ref: str, root: Path) -> Path:
-    """``--resume`` accepts a checkpoint directory or a run id (looked up under ``root``)."""
+def find_checkpoint_dir(ref: str, root: Path, flag: str = "--resume") -> Path:
+    """``--resume`` (or ``flag``) accepts a checkpoint directory or a run id (looked up under ``root``)."""
     p = Path(ref).expanduser()
     if p.is_dir():
         return p.resolve()
     if "/" not in ref and (root / ref).is_dir():
         return (root / ref).resolve()
-    raise RuntimeFailure(f"--resume {ref}: no checkpoint directory {p} and no run {ref!r} under {root}")
+    raise RuntimeFailure(f"{flag} {ref}: no checkpoint directory {p} and no run {ref!r} under {root}")

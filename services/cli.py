@@ -20,7 +20,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from services import cli_baseline, cli_compare, cli_levels, cli_metatest, cli_train, cli_ui
+    from services import cli_baseline, cli_compare, cli_levels, cli_metatest, cli_sync, cli_train, cli_ui
 
     parser = _Parser(prog="groove", description="GROOVE: meta-learned RL update rules.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_metatest.add_parser(sub)
     cli_metatest.add_export_parser(sub)
     cli_compare.add_parser(sub)
+    cli_sync.add_parser(sub)
     cli_ui.add_parser(sub)
     return parser
 

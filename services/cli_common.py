@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import socket
+from pathlib import Path
 
 from services import paths
 from services.errors import RuntimeFailure, UsageError
@@ -61,6 +62,33 @@ def connect_ray(address: str | None) -> bool:
         raise RuntimeFailure(f"could not start or join Ray ({address or 'local'}): {' '.join(str(e).split())[:300]}") from None
     return True
 
+
+
+def run_directory(ref: str, tracking_uri: str | None, flag: str) -> Path:
+    """A run's checkpoint directory from ``ref``: the directory itself, a run id under the
+    groove home, or a run id whose checkpoints live elsewhere (``--checkpoint-dir``), which
+    its MLflow tag says."""
+    from services import checkpoints
+
+    try:
+        return checkpoints.find_checkpoint_dir(ref, paths.checkpoint_root(), flag)
+    except RuntimeFailure:
+        if not looks_like_run_id(ref):
+            raise
+    from services import tracking
+
+    client = tracking.connect(tracking_uri or paths.default_tracking_uri())
+    try:
+        tag = client.get_run(ref).data.tags.get("groove.checkpoint_dir")
+    except Exception:
+        tag = None
+    if tag and Path(tag).is_dir():
+        return Path(tag)
+    raise RuntimeFailure(f"{flag} {ref}: no checkpoints found for this run")
+
+
+def looks_like_run_id(ref: str) -> bool:
+    return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
 
 
 def resolve_level(name: str, seed: int | None):

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.cli_common import looks_like_run_id
 from services.errors import RuntimeFailure, UsageError, check_writable
 
 AGGREGATES = ("iqm", "mean", "median", "optimality_gap")
@@ -48,10 +49,6 @@ def add_parser(sub) -> None:
 # -- inputs -----------------------------------------------------------------------------------
 
 
-def _looks_like_run_id(ref: str) -> bool:
-    return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
-
-
 def _suites_of(payload, where: str) -> dict[str, dict]:
     """suite -> result, from a single result or a ``--suite all`` object."""
     if isinstance(payload, dict) and "suite" in payload and "envs" in payload:
@@ -68,7 +65,7 @@ def load_input(ref: str, uri: str | None = None) -> dict[str, dict]:
             return _suites_of(json.loads(path.read_text()), ref)
         except ValueError:
             raise UsageError(f"{ref}: not valid JSON") from None
-    if not _looks_like_run_id(ref):
+    if not looks_like_run_id(ref):
         raise UsageError(f"{ref}: no such file (and not an MLflow run id)")
     import tempfile
 

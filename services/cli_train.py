@@ -2,7 +2,7 @@
 
     groove train [--preset P] [--config FILE] [-o key=value ...] [--address ADDR]
                  [--tracking-uri URI] [--experiment NAME] [--checkpoint-dir DIR]
-                 [--checkpoint-every N] [--resume RUN_ID|DIR] [--num-learners N]
+                 [--checkpoint-every N] [--resume RUN_ID|DIR|latest] [--num-learners N]
                  [--max-steps N]
 
 A bare ``groove train`` runs the ``cpu`` preset on an embedded local Ray, logging to the
@@ -27,7 +27,7 @@ import warnings
 from pathlib import Path
 
 from services import config, paths
-from services.cli_common import connect_ray, setup_jax_cache
+from services.cli_common import connect_ray, run_directory, setup_jax_cache
 from services.errors import RuntimeFailure, UsageError, logged_failure
 
 
@@ -48,7 +48,8 @@ def add_parser(sub) -> None:
     p.add_argument("--experiment", default=None, help="MLflow experiment name (config key experiment)")
     p.add_argument("--checkpoint-dir", default=None, metavar="DIR", help="this run's checkpoint directory (default: <home>/checkpoints/<run id>)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="N", help="meta-steps between checkpoints")
-    p.add_argument("--resume", default=None, metavar="RUN_ID|DIR", help="continue a run from its last intact checkpoint")
+    p.add_argument("--resume", default=None, metavar="RUN_ID|DIR|latest",
+                   help="continue a run from its last intact checkpoint (latest: the experiment's newest run)")
     p.add_argument("--num-learners", type=int, default=None, metavar="N", help="learners, each with num_lifetimes lifetimes")
     p.add_argument("--max-steps", type=int, default=None, metavar="N", help="total meta-steps of the run")
     p.set_defaults(run=run)
@@ -111,28 +112,30 @@ def _check_fresh_dir(directory: Path) -> None:
 
 
 def _resume_dir(args) -> Path:
-    from services import checkpoints
+    if args.resume == "latest":
+        return _latest_run_dir(args)
+    return run_directory(args.resume, args.tracking_uri, "--resume")
 
-    try:
-        return checkpoints.find_checkpoint_dir(args.resume, paths.checkpoint_root())
-    except RuntimeFailure:
-        if not _looks_like_run_id(args.resume):
-            raise
-    # A run id whose checkpoints live elsewhere (--checkpoint-dir): the run's tag says where.
+
+def _latest_run_dir(args) -> Path:
+    """``--resume latest``: the newest run (by start time) of the job's experiment (the
+    ``experiment`` key, from the flags and overrides over the default preset) whose
+    checkpoint directory holds a checkpoint. What a resubmitted job whose driver died
+    runs, without knowing the run id."""
     from services import tracking
 
-    client = tracking.connect(args.tracking_uri or paths.default_tracking_uri())
-    try:
-        tag = client.get_run(args.resume).data.tags.get("groove.checkpoint_dir")
-    except Exception:
-        tag = None
-    if tag and Path(tag).is_dir():
-        return Path(tag)
-    raise RuntimeFailure(f"--resume {args.resume}: no checkpoints found for this run")
-
-
-def _looks_like_run_id(ref: str) -> bool:
-    return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
+    experiment = config.resolve(None, None, args.overrides, _flags(args)).experiment
+    uri = args.tracking_uri or paths.default_tracking_uri()
+    client = tracking.connect(uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise RuntimeFailure(f"--resume latest: no experiment {experiment!r} in {uri} (name it with --experiment)")
+    runs = client.search_runs([exp.experiment_id], order_by=["attributes.start_time DESC"], max_results=100)
+    for r in runs:
+        tag = r.data.tags.get("groove.checkpoint_dir")
+        if tag and Path(tag).is_dir() and any(p.name.isdigit() for p in Path(tag).iterdir()):
+            return Path(tag)
+    raise RuntimeFailure(f"--resume latest: no run of experiment {experiment!r} in {uri} has a checkpoint")
 
 
 # -- the run ------------------------------------------------------------------------------
@@ -148,6 +151,12 @@ def run(args) -> int:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     plan = _plan(args)  # UsageError (2) or a missing checkpoint (1): nothing started yet
     job = plan.job
+    from services import tracking
+
+    uri = args.tracking_uri or (plan.resume_meta or {}).get("tracking_uri") or paths.default_tracking_uri()
+    if paths.sqlite_path(uri) is not None and uri == paths.default_tracking_uri():
+        paths.groove_home().mkdir(parents=True, exist_ok=True)
+    client = tracking.connect(uri)  # an unreachable store is refused before Ray starts
 
     import ray
 
@@ -155,25 +164,21 @@ def run(args) -> int:
     try:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         use_gpu = config.check_cluster(job, gpus)
-        return _train(args, plan, use_gpu)
+        return _train(args, plan, use_gpu, client, uri)
     finally:
         if started_ray:
             ray.shutdown()
 
 
-def _train(args, plan: _Plan, use_gpu: bool) -> int:
+def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     from services import checkpoints, tracking
     from services.coordinator import Coordinator
 
     job = plan.job
-    uri = args.tracking_uri or (plan.resume_meta or {}).get("tracking_uri") or paths.default_tracking_uri()
-    if paths.sqlite_path(uri) is not None and uri == paths.default_tracking_uri():
-        paths.groove_home().mkdir(parents=True, exist_ok=True)
-    client = tracking.connect(uri)
-
+    logged = None
     if plan.resume_meta is not None:
         run_id = plan.resume_meta["run_id"]
-        tracking.reopen_run(client, run_id)
+        logged = tracking.reopen_run(client, run_id)
         ckpt_dir = plan.resume_dir
     else:
         # A sqlite store would put artifacts in ./mlruns of whatever directory this runs
@@ -202,7 +207,8 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
     _say(f"groove train: checkpoints in {ckpt_dir}")
 
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    tracker = tracking.Tracker(client, run_id, ckpt_dir)
+    tracker = tracking.Tracker(client, run_id, ckpt_dir, logged=logged)
+    tracker.spool.write_record(run_id, uri)
     artifacts = ckpt_dir / "artifacts"
     artifacts.mkdir(exist_ok=True)
     (artifacts / "config.yaml").write_text(config.to_yaml(job))
@@ -262,7 +268,6 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
         else:
             status, code = "FINISHED", 0
             _say(f"groove train: finished {step} meta-steps; run {run_id}")
-        return code
     except (UsageError, RuntimeFailure):
         raise
     except KeyboardInterrupt:
@@ -272,9 +277,31 @@ def _train(args, plan: _Plan, use_gpu: bool) -> int:
         raise logged_failure("training", e, ckpt_dir / "error.log") from None
     finally:
         restore_sigint()
-        with warnings.catch_warnings():
-            warnings.showwarning = _show_warning
-            tracker.close(status)
+        owed = _close_tracker(tracker, status, job.tracking_wait_s if status == "FINISHED" else 0.0, uri)
+    if owed:
+        raise RuntimeFailure(
+            f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} kept in "
+            f"{tracker.spool.dir}; send them with: {_sync_command(run_id, uri)}"
+        )
+    return code
+
+
+def _sync_command(run_id: str, uri: str) -> str:
+    return f"groove sync {run_id}" + ("" if uri == paths.default_tracking_uri() else f" --tracking-uri {uri}")
+
+
+def _close_tracker(tracker, status: str, wait_s: float, uri: str):
+    """Close the run's tracking: a finished run waits up to ``wait_s`` for its store; an
+    interrupted or failed one does not make its user wait (its spool is sent later)."""
+    from services.tracking import TrackingWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        owed = tracker.close(status, wait_s=wait_s, on_wait=lambda msg: _say(f"groove train: {msg}"))
+    if owed and status != "FINISHED":
+        _show_warning(f"{owed.describe()} not yet in MLflow; kept in {tracker.spool.dir}; "
+                      f"send them with: {_sync_command(tracker.run_id, uri)}", TrackingWarning, "", 0)
+    return owed if status == "FINISHED" else None
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):

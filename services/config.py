@@ -70,6 +70,9 @@ class TrainJobConfig(MetaTrainConfig):
     metatest_seeds: int = 2
     metatest_updates: int | None = None
     experiment: str = "groove"
+    # At the end of a run, how long to wait for a tracking store that does not answer
+    # before leaving what it is owed in the run's spool (`groove sync` sends it later).
+    tracking_wait_s: float = 300.0
 
     # -- derived ---------------------------------------------------------------------
 
@@ -99,7 +102,7 @@ _SERVICE_FIELDS = tuple(
 # Fields that may change when a run is resumed: they do not change what it computes.
 RESUMABLE_FIELDS = (
     "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels", "num_scorers",
-    "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates",
+    "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates", "tracking_wait_s",
 )
 
 
@@ -242,6 +245,8 @@ def validate(cfg: TrainJobConfig) -> None:
         raise UsageError(f"config key 'seed' must be in [0, 2**32), got {cfg.seed}")
     if cfg.top_levels < 0:
         raise UsageError(f"config key 'top_levels' must be >= 0, got {cfg.top_levels}")
+    if cfg.tracking_wait_s < 0:
+        raise UsageError(f"config key 'tracking_wait_s' must be >= 0, got {cfg.tracking_wait_s}")
     if cfg.metatest_every < 0:
         raise UsageError(f"config key 'metatest_every' must be >= 0, got {cfg.metatest_every}")
     if cfg.metatest_every % cfg.checkpoint_every:

@@ -2,11 +2,14 @@
 
 `Tracker.log_metrics` only puts the row on a queue; a background thread batches rows
 into `MlflowClient.log_batch` calls, so a meta-step never waits for the tracking store.
-When the store is unreachable the thread keeps the rows in memory, appends them to a
-local JSONL spool file (``unsent_metrics.jsonl`` in the run's checkpoint directory) and
-retries with backoff; once everything is sent the spool is emptied. A tracker that closes
-while the store is still away leaves the spool behind and says so, and a resumed run
-sends it first: rows may arrive late or twice, never be lost silently.
+When the store is unreachable the thread keeps the rows in memory, appends them to the
+run's spool (`services.spool`, in its checkpoint directory) and retries with backoff;
+once everything is sent the spool is emptied. Rows may arrive late, never twice: rows
+whose delivery is in doubt are checked against the store before they are resent.
+
+At the end of a run the tracker waits a bounded time for a store that does not answer.
+What it still could not send stays in the spool, with the run's final status, and the
+next tracker of the run (a resumed job, or `groove sync`) sends it.
 
 Artifacts (files or directories) go through the same queue and are retried likewise;
 their local copies stay under the checkpoint directory.
@@ -14,26 +17,29 @@ their local copies stay under the checkpoint directory.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import queue
+import re
+import socket
 import subprocess
 import threading
 import time
+import urllib.parse
 import warnings
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 from services.errors import RuntimeFailure
+from services.spool import METRICS_NAME, Artifact, Owed, Spool
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 # Fail fast against a dead server: the loop's thread retries on its own schedule.
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 
-SPOOL_NAME = "unsent_metrics.jsonl"
+SPOOL_NAME = METRICS_NAME
+WAIT_RETRY_S = 2.0  # how often a closing tracker knocks on a store that does not answer
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 MAX_PARAMS = 100  # ... and on params per call
 
@@ -55,7 +61,8 @@ def git_commit(start: Path | None = None) -> str | None:
 
 
 def connect(uri: str):
-    """An `MlflowClient` for ``uri`` that has answered once; RuntimeFailure otherwise."""
+    """An `MlflowClient` for ``uri`` that has answered once; RuntimeFailure otherwise, in one
+    whole line that names the URI and the cause."""
     import logging
 
     from mlflow import MlflowClient
@@ -68,6 +75,7 @@ def connect(uri: str):
     db = paths.sqlite_path(uri)
     if db is not None and not db.parent.is_dir():
         raise RuntimeFailure(f"MLflow tracking URI {uri}: directory {db.parent} does not exist")
+    _check_listening(uri)
     try:
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
@@ -76,9 +84,33 @@ def connect(uri: str):
     return client
 
 
+def _check_listening(uri: str, timeout: float = 5.0) -> None:
+    """For a server URI, a TCP connect first: its error says what is wrong in a few words,
+    where MLflow's own is a wrapped, several-hundred-character retry report."""
+    parsed = urllib.parse.urlsplit(uri)
+    if parsed.scheme not in ("http", "https") or not parsed.hostname:
+        return
+    try:
+        port = parsed.port or (443 if parsed.scheme == "https" else 80)
+    except ValueError:
+        raise RuntimeFailure(f"MLflow tracking URI {uri}: bad port") from None
+    try:
+        with socket.create_connection((parsed.hostname, port), timeout=timeout):
+            pass
+    except OSError as e:
+        cause = e.strerror or type(e).__name__
+        raise RuntimeFailure(f"MLflow tracking URI {uri} unreachable: {cause.lower()} ({parsed.hostname}:{port})") from None
+
+
 def _one_line(e: BaseException, limit: int = 240) -> str:
+    """The error as one line; a long one is cut at a word, and the cut is marked."""
     text = " ".join(str(e).split()) or type(e).__name__
-    return text[:limit]
+    errno = re.search(r"\[Errno -?\d+\] [^'\")(]+", text)
+    if errno and len(text) > limit:
+        return errno.group(0).strip()
+    if len(text) <= limit:
+        return text
+    return text[:limit].rsplit(" ", 1)[0] + " …"
 
 
 def experiment_id(client, name: str, artifact_location: str | None = None) -> str:
@@ -90,52 +122,59 @@ def experiment_id(client, name: str, artifact_location: str | None = None) -> st
     return client.create_experiment(name, artifact_location=artifact_location)
 
 
-@dataclass
-class _Artifact:
-    local: str
-    artifact_path: str | None
-
-
 class Tracker:
     """Streams one run's metrics and artifacts from a background thread.
 
     ``client`` is an `MlflowClient` (or anything with its ``log_batch``,
-    ``log_artifact``, ``log_artifacts`` and ``set_terminated``); only the thread uses it
-    after construction.
+    ``get_metric_history``, ``log_artifact``, ``log_artifacts`` and ``set_terminated``);
+    only the thread uses it after construction, until `close`.
+
+    Each (metric, step) reaches the store once. ``logged`` holds what the store already
+    has (a resumed run redoes the steps after its last checkpoint: they are not logged
+    again). A batch whose reply was lost may have landed, and so may the rows of a spool
+    left by an earlier process: before such rows are sent again, the store is asked which
+    of their steps it holds, and those are dropped.
     """
 
-    def __init__(self, client, run_id: str, spool_dir: str | Path, retry_s: float = 1.0, max_retry_s: float = 30.0):
+    def __init__(self, client, run_id: str, spool_dir: str | Path, retry_s: float = 1.0, max_retry_s: float = 30.0,
+                 logged: dict[str, set[int]] | None = None):
         self.client = client
         self.run_id = run_id
-        self.spool = Path(spool_dir) / SPOOL_NAME
-        self.spool.parent.mkdir(parents=True, exist_ok=True)
+        self.spool = Spool(spool_dir)
+        self.spool.acquire()  # one tracker per run directory: a second would send the spool twice
+        self._logged = logged or {}
         self._retry_s, self._max_retry_s = retry_s, max_retry_s
         self._queue: queue.Queue = queue.Queue()
         self._pending: deque = deque()  # Metric rows not yet accepted by the store, oldest first
         self._spooled = 0  # how many of the oldest pending rows are already in the spool file
-        self._artifacts: deque[_Artifact] = deque()
+        self._unsure = 0  # how many of the oldest pending rows may already be in the store
+        self._artifacts: deque[Artifact] = deque(self.spool.load_artifacts())
         self._lock = threading.Lock()  # guards the counters read by other threads
         self._waiters: list[threading.Event] = []  # flush() calls waiting for "all sent"
         self.sent = 0
         self.failures = 0
+        self.failing = False  # the last attempt to reach the store failed
         self.last_error: str | None = None
-        self._load_spool()
+        rows = self.spool.load_rows()
+        self._pending.extend(rows)
+        self._spooled = self._unsure = len(rows)
         self._thread = threading.Thread(target=self._loop, name="groove-tracking", daemon=True)
-        self._closing = False
         self._thread.start()
 
     # -- the training thread's side ---------------------------------------------------
 
     def log_metrics(self, metrics: dict, step: int) -> None:
-        """Queue one row of metrics at ``step``; non-finite values are left out."""
+        """Queue one row of metrics at ``step``; non-finite values, and values the store
+        already holds at this step, are left out."""
         ts = int(time.time() * 1000)
-        row = [(k, float(v), ts, int(step)) for k, v in metrics.items() if _finite(v)]
+        step = int(step)
+        row = [(k, float(v), ts, step) for k, v in metrics.items() if _finite(v) and step not in self._logged.get(k, ())]
         if row:
             self._queue.put(("metrics", row))
 
     def log_artifact(self, local: str | Path, artifact_path: str | None = None) -> None:
         """Queue a file or a directory (its contents) for upload under ``artifact_path``."""
-        self._queue.put(("artifact", _Artifact(str(local), artifact_path)))
+        self._queue.put(("artifact", Artifact(str(local), artifact_path)))
 
     @property
     def pending(self) -> int:
@@ -148,27 +187,52 @@ class Tracker:
         self._queue.put(("flush", done))
         return done.wait(timeout)
 
-    def close(self, status: str = "FINISHED", timeout: float = 30.0) -> int:
-        """Send what is left (within ``timeout``), mark the run ``status``; returns how many
-        metric rows stayed unsent (they are in the spool file, with a warning)."""
-        self._closing = True
+    def close(self, status: str | None = "FINISHED", timeout: float = 30.0, wait_s: float = 0.0, on_wait=None) -> Owed:
+        """Send what is left, mark the run ``status`` (None: leave it), and return what the
+        store is still owed (kept in the spool, with a warning; `groove sync` sends it later).
+
+        ``timeout`` bounds the sending of a store that answers. A store that does not answer
+        is waited for up to ``wait_s`` seconds more (after one ``on_wait(message)`` call
+        saying so), retrying every few seconds."""
+        deadline = time.monotonic() + max(timeout, wait_s)
+        done = self.flush(min(timeout, 2.0))
+        if not done and self.failing and wait_s > 0:
+            if on_wait is not None:
+                on_wait(f"MLflow unreachable ({self.last_error}); waiting up to {wait_s:g} s to send the run's last "
+                        f"{self.pending} metric values" + (f" and its {status} status" if status else ""))
+            self._max_retry_s = min(self._max_retry_s, WAIT_RETRY_S)
+        if not done:
+            self.flush(max(0.0, deadline - time.monotonic()))
         self._queue.put(("stop", None))
-        self._thread.join(timeout)
+        self._thread.join(max(1.0, deadline - time.monotonic()))
         with self._lock:
             unsent = len(self._pending)
             self._spool_rest()
-        if unsent or self._artifacts:
+            self.spool.replace_artifacts(self._artifacts)
+        told = status is None or self._terminate(status, deadline)
+        self.spool.release()
+        owed = Owed(unsent, len(self._artifacts), None if told else status)
+        if owed:
             warnings.warn(
-                f"MLflow unreachable ({self.last_error}): {unsent} metric values kept in {self.spool} "
-                f"and {len(self._artifacts)} artifacts not uploaded; they are sent when the run is resumed",
+                f"MLflow unreachable ({self.last_error}): {owed.describe()} kept in {self.spool.dir}; "
+                f"`groove sync {self.run_id}` sends them",  # the CLI says it with the store's URI
                 TrackingWarning,
                 stacklevel=2,
             )
-        try:
-            self.client.set_terminated(self.run_id, status)
-        except Exception as e:
-            warnings.warn(f"could not mark MLflow run {self.run_id} {status}: {_one_line(e)}", TrackingWarning, stacklevel=2)
-        return unsent
+        return owed
+
+    def _terminate(self, status: str, deadline: float) -> bool:
+        while True:
+            try:
+                self.client.set_terminated(self.run_id, status)
+                self.spool.status_sent()
+                return True
+            except Exception as e:
+                self.last_error = _one_line(e)
+                if time.monotonic() + WAIT_RETRY_S > deadline:
+                    self.spool.owe_status(status)
+                    return False
+                time.sleep(WAIT_RETRY_S)
 
     # -- the thread -------------------------------------------------------------------
 
@@ -215,17 +279,24 @@ class Tracker:
         from mlflow.entities import Metric
 
         try:
+            if self._unsure:
+                self._drop_landed()
             while self._pending:
                 with self._lock:
                     batch = [self._pending[i] for i in range(min(MAX_BATCH, len(self._pending)))]
-                self.client.log_batch(self.run_id, metrics=[Metric(k, v, ts, s) for k, v, ts, s in batch])
+                try:
+                    self.client.log_batch(self.run_id, metrics=[Metric(k, v, ts, s) for k, v, ts, s in batch])
+                except Exception:
+                    self._unsure = max(self._unsure, len(batch))  # it may have landed all the same
+                    raise
                 with self._lock:
                     for _ in batch:
                         self._pending.popleft()
                     self.sent += len(batch)
+                    self._unsure = max(0, self._unsure - len(batch))
                     if self._spooled:
                         self._spooled = max(0, self._spooled - len(batch))
-                        self._rewrite_spool()
+                        self.spool.replace_rows(self._pending[i] for i in range(self._spooled))
             while self._artifacts:
                 a = self._artifacts[0]
                 if Path(a.local).is_dir():
@@ -233,50 +304,39 @@ class Tracker:
                 else:
                     self.client.log_artifact(self.run_id, a.local, a.artifact_path)
                 self._artifacts.popleft()
+            self.spool.replace_artifacts(())
+            self.failing = False
             return True
         except Exception as e:  # connection refused, timeouts, server errors: retry later
             self.failures += 1
+            self.failing = True
             self.last_error = _one_line(e)
             with self._lock:
                 self._spool_rest()
+                self.spool.replace_artifacts(self._artifacts)
             return False
+
+    def _drop_landed(self) -> None:
+        """Ask the store which of the unsure rows' steps it holds, and drop those rows."""
+        with self._lock:
+            unsure = [self._pending[i] for i in range(self._unsure)]
+        held = {k: {m.step for m in self.client.get_metric_history(self.run_id, k)} for k in {r[0] for r in unsure}}
+        with self._lock:
+            keep = [r[3] not in held[r[0]] for r in unsure]
+            spooled_unsure = min(self._spooled, len(unsure))
+            rest = [self._pending[i] for i in range(len(unsure), len(self._pending))]
+            self._pending = deque([r for r, k in zip(unsure, keep) if k] + rest)
+            self._spooled = sum(keep[:spooled_unsure]) + max(0, self._spooled - len(unsure))
+            self._unsure = 0
+            self.spool.replace_rows(self._pending[i] for i in range(self._spooled))
 
     # -- the spool file (called with the lock held) ----------------------------------
 
     def _spool_rest(self) -> None:
         if self._spooled >= len(self._pending):
             return
-        with open(self.spool, "a") as f:
-            for i in range(self._spooled, len(self._pending)):
-                k, v, ts, s = self._pending[i]
-                f.write(json.dumps({"key": k, "value": v, "timestamp": ts, "step": s}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        self.spool.append_rows(self._pending[i] for i in range(self._spooled, len(self._pending)))
         self._spooled = len(self._pending)
-
-    def _rewrite_spool(self) -> None:
-        """Keep in the spool exactly the pending rows that were spooled and are still unsent."""
-        tmp = self.spool.with_suffix(".tmp")
-        with open(tmp, "w") as f:
-            for i in range(self._spooled):
-                k, v, ts, s = self._pending[i]
-                f.write(json.dumps({"key": k, "value": v, "timestamp": ts, "step": s}) + "\n")
-        os.replace(tmp, self.spool)
-        if not self._spooled:
-            self.spool.unlink(missing_ok=True)
-
-    def _load_spool(self) -> None:
-        if not self.spool.exists():
-            return
-        rows = []
-        for line in self.spool.read_text().splitlines():
-            try:
-                d = json.loads(line)
-                rows.append((d["key"], float(d["value"]), int(d["timestamp"]), int(d["step"])))
-            except (ValueError, KeyError, TypeError):
-                continue  # a line torn by a crash mid-write
-        self._pending.extend(rows)
-        self._spooled = len(rows)
 
 
 def _finite(v) -> bool:
@@ -306,10 +366,16 @@ def start_run(
     return run.info.run_id
 
 
-def reopen_run(client, run_id: str) -> None:
-    """Mark an existing run RUNNING again (``--resume``); RuntimeFailure if it is not there."""
+def reopen_run(client, run_id: str) -> dict[str, set[int]]:
+    """Mark an existing run RUNNING again (``--resume``) and return the steps of each metric
+    it already holds (a `Tracker`'s ``logged``); RuntimeFailure if it is not there."""
     try:
-        client.get_run(run_id)
+        run = client.get_run(run_id)
     except Exception as e:
         raise RuntimeFailure(f"MLflow run {run_id} not found in the tracking store: {_one_line(e)}") from None
     client.update_run(run_id, status="RUNNING")
+    return logged_steps(client, run_id, run.data.metrics)
+
+
+def logged_steps(client, run_id: str, keys) -> dict[str, set[int]]:
+    return {k: {m.step for m in client.get_metric_history(run_id, k)} for k in keys}

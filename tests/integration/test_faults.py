@@ -218,7 +218,9 @@ def test_sigkilled_train_resumes_from_the_last_complete_checkpoint(ray_cluster, 
     assert last >= 2
     total = last + 2
 
-    code = main(["train", "--resume", str(ckpt), "--max-steps", str(total)])
+    # Resubmitted without the run id: the experiment's newest run with a checkpoint.
+    code = main(["train", "--resume", "latest", "--experiment", "groove-smoke", "--tracking-uri", uri,
+                 "--max-steps", str(total)])
     assert code == 0
     job = config.resolve("smoke")
     trainer = trainer_for(job.global_core())
@@ -231,4 +233,5 @@ def test_sigkilled_train_resumes_from_the_last_complete_checkpoint(ray_cluster, 
         assert np.array_equal(np.asarray(x), np.asarray(y))
     client = MlflowClient(uri)
     assert client.get_run(run_id).info.status == "FINISHED"
-    assert {m.step for m in client.get_metric_history(run_id, "meta/loss")} == set(range(1, total + 1))
+    # The steps after the last checkpoint ran twice but are logged once.
+    assert sorted(m.step for m in client.get_metric_history(run_id, "meta/loss")) == list(range(1, total + 1))

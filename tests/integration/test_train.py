@@ -162,6 +162,7 @@ def test_resume_by_directory(smoke, store, tmp_path, trainer):
         (["--preset", "smoke", "-o", "learner_device=gpu"], 2, "'num_learners': 1 GPU learners but the cluster has 0 GPUs"),
         (["--resume", "/nonexistent/groove/run"], 1, "--resume /nonexistent/groove/run"),
         (["--resume", "no-such-run"], 1, "no-such-run"),
+        (["--resume", "latest", "--experiment", "no-such-experiment"], 1, "--resume latest: no experiment 'no-such-experiment'"),
         (["--preset", "smoke", "--address", "127.0.0.1:9"], 1, "Ray cluster at 127.0.0.1:9 unreachable"),
         (["--preset", "smoke", "--tracking-uri", "http://127.0.0.1:9"], 1, "MLflow tracking URI http://127.0.0.1:9 unreachable"),
     ],

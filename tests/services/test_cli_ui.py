@@ -18,11 +18,7 @@ from pathlib import Path
 from services import paths
 from services.cli import main
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from mlflow_server import free_port
 
 
 def get(url: str):

@@ -11,6 +11,7 @@ import pytest
 
 from services import paths, tracking
 from services.errors import RuntimeFailure
+from services.spool import Spool
 from services.tracking import Tracker, TrackingWarning
 
 
@@ -64,7 +65,7 @@ def test_run_params_tags_metrics_artifacts(client, run_id, tmp_path):
     t.log_artifact(tmp_path / "config.yaml")
     t.log_artifact(tmp_path / "levels", "levels/step_000004")
     assert t.flush(60)
-    assert t.close() == 0
+    assert not t.close()  # nothing owed
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED"
     assert run.data.params["meta_lr"] == "0.001" and run.data.tags["groove.preset"] == "smoke"
@@ -127,9 +128,11 @@ def test_unsent_metrics_survive_the_tracker_and_are_sent_on_resume(client, run_i
     t = Tracker(flaky, run_id, tmp_path / "ckpt", retry_s=0.05, max_retry_s=0.1)
     for step in range(3):
         t.log_metrics({"throughput/meta_steps_per_s": 2.0 + step}, step)
-    with pytest.warns(TrackingWarning, match="3 metric values kept in"):
-        assert t.close(timeout=10) == 3
+    with pytest.warns(TrackingWarning, match="3 metric values and the FINISHED status kept in"):
+        owed = t.close(timeout=3)
+    assert (owed.metrics, owed.artifacts, owed.status) == (3, 0, "FINISHED")
     assert history(client, run_id, "throughput/meta_steps_per_s") == []
+    assert client.get_run(run_id).info.status == "RUNNING"
     # The next tracker of this run (a resumed job) finds the spool and sends it first.
     again = Tracker(client, run_id, tmp_path / "ckpt")
     again.log_metrics({"throughput/meta_steps_per_s": 9.0}, 3)
@@ -139,16 +142,106 @@ def test_unsent_metrics_survive_the_tracker_and_are_sent_on_resume(client, run_i
     assert not (tmp_path / "ckpt" / tracking.SPOOL_NAME).exists()
 
 
+class LostReply(Flaky):
+    """The real client, except that the first ``n`` log_batch calls land and then fail, as
+    when the server's reply is lost on the way back."""
+
+    def __init__(self, real, n):
+        super().__init__(real)
+        self.n = n
+
+    def __getattr__(self, name):
+        attr = getattr(self.real, name)
+        if name != "log_batch":
+            return attr
+
+        def call(*a, **k):
+            attr(*a, **k)
+            if self.n > 0:
+                self.n -= 1
+                raise TimeoutError("read timed out")
+
+        return call
+
+
+def test_a_batch_whose_reply_was_lost_is_not_logged_twice(client, run_id, tmp_path):
+    lossy = LostReply(client, 1)
+    t = Tracker(lossy, run_id, tmp_path / "ckpt", retry_s=0.05, max_retry_s=0.1)
+    for step in range(4):
+        t.log_metrics({"meta/loss": float(step), "meta/grad_norm": 2.0 * step}, step)
+        if step == 1:
+            assert t.flush(60)
+            lossy.n = 1  # and the next batch's reply is lost too
+    assert t.flush(60)
+    assert not t.close()
+    assert t.failures == 2
+    assert history(client, run_id, "meta/loss") == [(s, float(s)) for s in range(4)]
+    assert history(client, run_id, "meta/grad_norm") == [(s, 2.0 * s) for s in range(4)]
+
+
+def test_a_spool_already_delivered_by_a_crashed_process_is_not_sent_again(client, run_id, tmp_path):
+    # A process that crashed after a batch landed but before it emptied its spool.
+    client.log_batch(run_id, metrics=[tracking_metric("buffer/replay_fraction", 0.5, 0)])
+    Spool(tmp_path / "ckpt").append_rows([("buffer/replay_fraction", 0.5, 1, 0), ("buffer/replay_fraction", 0.25, 2, 1)])
+    t = Tracker(client, run_id, tmp_path / "ckpt")
+    assert t.flush(60) and not t.close()
+    assert t.sent == 1  # the step-1 row only
+    assert history(client, run_id, "buffer/replay_fraction") == [(0, 0.5), (1, 0.25)]
+
+
+def tracking_metric(key, value, step):
+    from mlflow.entities import Metric
+
+    return Metric(key, value, 0, step)
+
+
+def test_a_resumed_run_does_not_log_the_steps_the_store_has(client, run_id, tmp_path):
+    t = Tracker(client, run_id, tmp_path / "ckpt")
+    for step in range(1, 6):
+        t.log_metrics({"meta/loss": float(step)}, step)
+    assert t.flush(60)
+    t.close("KILLED")  # ... and the last checkpoint was at step 3: steps 4 and 5 are redone
+    logged = tracking.reopen_run(client, run_id)
+    assert logged == {"meta/loss": {1, 2, 3, 4, 5}}
+    again = Tracker(client, run_id, tmp_path / "ckpt", logged=logged)
+    for step in range(4, 8):
+        again.log_metrics({"meta/loss": 10.0 * step}, step)
+    assert again.flush(60) and not again.close()
+    assert history(client, run_id, "meta/loss") == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 4.0), (5, 5.0), (6, 60.0), (7, 70.0)]
+
+
+def test_one_live_tracker_per_run_directory(client, run_id, tmp_path):
+    t = Tracker(client, run_id, tmp_path / "ckpt")
+    with pytest.raises(RuntimeFailure, match="another live process is tracking"):
+        Tracker(client, run_id, tmp_path / "ckpt")
+    t.close()
+    Tracker(client, run_id, tmp_path / "ckpt").close()  # free again once closed
+
+
+def test_close_waits_a_bounded_time_for_the_store(client, run_id, tmp_path):
+    flaky = Flaky(client)
+    t = Tracker(flaky, run_id, tmp_path / "ckpt", retry_s=0.05, max_retry_s=0.2)
+    flaky.down.set()
+    t.log_metrics({"meta/loss": 1.0}, 1)
+    said = []
+    threading.Timer(3.0, flaky.down.clear).start()  # the store comes back during the wait
+    owed = t.close(wait_s=30, on_wait=said.append)
+    assert not owed and len(said) == 1 and "waiting up to 30 s" in said[0] and "FINISHED status" in said[0]
+    assert client.get_run(run_id).info.status == "FINISHED"
+    assert history(client, run_id, "meta/loss") == [(1, 1.0)]
+    assert not Spool(tmp_path / "ckpt").owes()
+
+
 def test_reopen_run(client, run_id):
     client.set_terminated(run_id, "KILLED")
-    tracking.reopen_run(client, run_id)
+    assert tracking.reopen_run(client, run_id) == {}
     assert client.get_run(run_id).info.status == "RUNNING"
     with pytest.raises(RuntimeFailure, match="not found"):
         tracking.reopen_run(client, "0" * 32)
 
 
 def test_unreachable_stores_are_runtime_failures(tmp_path):
-    with pytest.raises(RuntimeFailure, match="unreachable"):
+    with pytest.raises(RuntimeFailure, match=r"^MLflow tracking URI http://127.0.0.1:9 unreachable: connection refused"):
         tracking.connect("http://127.0.0.1:9")  # the discard port: connection refused
     with pytest.raises(RuntimeFailure, match="does not exist"):
         tracking.connect(paths.sqlite_uri(tmp_path / "no" / "such" / "mlflow.db"))
