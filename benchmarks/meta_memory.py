@@ -15,6 +15,12 @@ chunks (``lifetime_minibatch``) and remat bound what is live at once.
     python benchmarks/meta_memory.py                 # paper shapes and the small CPU preset
     python benchmarks/meta_memory.py --preset small  # just the small one
     python benchmarks/meta_memory.py --run small:all:noremat  # execute and time one variant
+    python benchmarks/meta_memory.py --preset paper --table preset  # the paper preset's own table
+
+``--table preset`` sizes the tabular table to the groove preset's level distribution
+(`gridworld_for`: the paper preset's 10×10 grids with up to 5 objects make 100 × 2⁵ =
+3,200 states instead of 43,264) and draws the levels from it; that is what `groove
+train --preset paper` runs.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import jax
 
 from groove_core.agents.networks import make_agent
 from groove_core.envs.gridworld import GridWorld
-from groove_core.envs.levels import sample_level
+from groove_core.envs.levels import gridworld_for, sample_level
 from groove_core.lpg import meta
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
@@ -40,17 +46,22 @@ PRESETS = {
     # The shapes measured on the 2-core CPU in REFERENCE.md (GRU 256 like the public code).
     "small": (16, dict(num_inner_updates=5, rollout_len=20, num_envs=16), dict(hidden=256, cell="gru")),
 }
+# The groove preset whose level distribution sizes the table under ``--table preset``.
+TABLE_PRESET = {"paper": "paper", "tiny": "smoke"}
+PRESETS["tiny"] = (4, dict(num_inner_updates=2, rollout_len=10, num_envs=8), dict(hidden=16, cell="lstm"))
 VARIANTS = {
+    "tiny": [(None, False), (2, True)],
     "paper": [(None, False), (None, True), (128, True), (32, True), (32, False)],
     "small": [(None, False), (None, True), (4, True)],
 }
 
 
-def _inputs(num, env, agent, rule, cfg, key):
+def _inputs(num, env, agent, rule, cfg, key, dist=None):
     """(eta, states, levels, keys) for ``num`` lifetimes; call under `jax.eval_shape` for shapes."""
     k_eta, k_lv, k_st, k_run = jax.random.split(key, 4)
     eta = init_lpg(k_eta, rule)
-    levels = jax.vmap(sample_level)(jax.random.split(k_lv, num))
+    draw = sample_level if dist is None else (lambda k: sample_level(k, dist))
+    levels = jax.vmap(draw)(jax.random.split(k_lv, num))
     states = jax.vmap(lambda k, lv: meta.init_agent_state(k, env, agent, rule, lv, cfg))(
         jax.random.split(k_st, num), levels
     )
@@ -61,13 +72,26 @@ def _nbytes(tree) -> int:
     return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
 
-def analyse(preset: str, minibatch: int | None, remat: bool, run: bool = False) -> dict:
+def table_env(preset: str, table: str):
+    """``(env, level distribution or None)``: the padded 13×13×2⁸ table, or the one sized to
+    the groove preset's level distribution."""
+    if table == "padded":
+        return GridWorld(), None
+    if preset not in TABLE_PRESET:
+        raise SystemExit(f"--table preset: {preset!r} has no groove preset (choose from {', '.join(TABLE_PRESET)})")
+    from services import config  # the preset's level distribution (yaml only: no Ray or MLflow)
+
+    dist = config.resolve(TABLE_PRESET[preset]).levels
+    return gridworld_for(dist), dist
+
+
+def analyse(preset: str, minibatch: int | None, remat: bool, run: bool = False, table: str = "padded") -> dict:
     num, meta_fields, rule_fields = PRESETS[preset]
-    env = GridWorld()
+    env, dist = table_env(preset, table)
     agent = make_agent("tabular", env)
     rule = LPGRule(**rule_fields)
     cfg = meta.MetaConfig(**meta_fields, lifetime_minibatch=minibatch, remat=remat)
-    abstract = jax.eval_shape(lambda k: _inputs(num, env, agent, rule, cfg, k), jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(lambda k: _inputs(num, env, agent, rule, cfg, k, dist), jax.random.PRNGKey(0))
     fn = jax.jit(meta.batched_meta_gradient, static_argnums=(4, 5, 6, 7))
     t0 = time.perf_counter()
     compiled = fn.lower(*abstract, env, agent, rule, cfg).compile()
@@ -85,6 +109,7 @@ def analyse(preset: str, minibatch: int | None, remat: bool, run: bool = False) 
         "cell": f"{rule.cell}{rule.hidden}",
         "lifetime_minibatch": minibatch or num,
         "remat": remat,
+        "table": f"{env.table_size}x{env.table_size}x2^{env.table_objects}",
         "eta_params": sum(x.size for x in jax.tree.leaves(abstract[0])),
         "agent_params_per_lifetime": sum(x.size for x in jax.tree.leaves(abstract[1].params)) // num,
         "agent_states_gib": round(_nbytes(abstract[1]) / GIB, 3),
@@ -97,7 +122,7 @@ def analyse(preset: str, minibatch: int | None, remat: bool, run: bool = False) 
         "compile_s": round(compile_s, 1),
     }
     if run:
-        concrete = jax.jit(lambda k: _inputs(num, env, agent, rule, cfg, k))(jax.random.PRNGKey(0))
+        concrete = jax.jit(lambda k: _inputs(num, env, agent, rule, cfg, k, dist))(jax.random.PRNGKey(0))
         jax.block_until_ready(compiled(*concrete))  # warm-up
         t0 = time.perf_counter()
         steps = 3
@@ -122,16 +147,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=[*PRESETS, "all"], default=None,
                     help="variants to analyse (default: all, or none when --run is given)")
+    ap.add_argument("--table", choices=["padded", "preset"], default="padded",
+                    help="the padded 13x13x2^8 table, or the one sized to the groove preset's levels")
+    ap.add_argument("--variant", action="append", default=[], metavar="MINIBATCH:remat|noremat",
+                    help="analyse only these variants of --preset (default: its list)")
     ap.add_argument("--run", action="append", default=[], metavar="PRESET:MINIBATCH:remat|noremat",
                     help="also execute this variant on real arrays and time a meta-step")
     args = ap.parse_args()
     preset = args.preset or ("all" if not args.run else None)
     presets = list(PRESETS) if preset == "all" else [preset] if preset else []
     for preset in presets:
-        for minibatch, remat in VARIANTS[preset]:
-            print(json.dumps(analyse(preset, minibatch, remat)), flush=True)
+        variants = [_parse_run(f"{preset}:{v}")[1:] for v in args.variant] or VARIANTS[preset]
+        for minibatch, remat in variants:
+            print(json.dumps(analyse(preset, minibatch, remat, table=args.table)), flush=True)
     for spec in args.run:
-        print(json.dumps(analyse(*_parse_run(spec), run=True)), flush=True)
+        print(json.dumps(analyse(*_parse_run(spec), run=True, table=args.table)), flush=True)
 
 
 if __name__ == "__main__":

@@ -1,12 +1,14 @@
 """Print pyproject.toml's pinned dependencies as a requirements file, for the image builds.
 
 The images install the project's own pins and nothing else, so they cannot drift from
-pyproject.toml. The CUDA image changes exactly one thing: the jax extra (`jax[cpu]==V`
-becomes `jax[cuda12]==V`, same V). Standard library only: it runs before anything is
-installed.
+pyproject.toml. The CUDA image installs what `pip install '.[cuda]'` does: the `cuda`
+optional dependencies replace the base pin of the same name (`jax[cpu]==V` becomes
+`jax[cuda12]==V`, same V) and add the rest (`nvidia-ml-py`). Standard library only: it
+runs before anything is installed.
 
     python docker/pyproject_requirements.py pyproject.toml                    # as pinned
-    python docker/pyproject_requirements.py pyproject.toml --jax-extra cuda12 # GPU image
+    python docker/pyproject_requirements.py pyproject.toml --extra cuda       # GPU image
+    python docker/pyproject_requirements.py pyproject.toml --jax-extra cuda12 # just swap jax's extra
     python docker/pyproject_requirements.py pyproject.toml --only mlflow      # one pin
 """
 
@@ -45,8 +47,24 @@ def jax_pin(deps: list[str]) -> tuple[str, str]:
     return pins[0]["extra"], pins[0]["version"]
 
 
-def requirements(pyproject_path: str, jax_extra: str | None = None, only: list[str] | None = None) -> list[str]:
+def optional(pyproject_path: str, extra: str) -> list[str]:
+    with open(pyproject_path, "rb") as f:
+        extras = tomllib.load(f)["project"].get("optional-dependencies", {})
+    if extra not in extras:
+        raise ValueError(f"no optional dependencies {extra!r} in {pyproject_path}")
+    return list(extras[extra])
+
+
+def requirements(pyproject_path: str, jax_extra: str | None = None, only: list[str] | None = None,
+                 extra: str | None = None) -> list[str]:
     deps = dependencies(pyproject_path)
+    if extra is not None:
+        jax_pin(deps)  # the base must pin jax exactly, or the swap below could drift
+        added = optional(pyproject_path, extra)
+        by_name = {requirement_name(a): a for a in added}
+        if "jax" in by_name and jax_pin([by_name["jax"]])[1] != jax_pin(deps)[1]:
+            raise ValueError(f"extra {extra!r} pins another jax version than the base: {by_name['jax']}")
+        deps = [by_name.pop(requirement_name(d), d) for d in deps] + list(by_name.values())
     if jax_extra is not None:
         _, version = jax_pin(deps)
         deps = [f"jax[{jax_extra}]=={version}" if requirement_name(d) == "jax" else d for d in deps]
@@ -62,11 +80,12 @@ def requirements(pyproject_path: str, jax_extra: str | None = None, only: list[s
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("pyproject")
+    parser.add_argument("--extra", help="add an optional-dependency group, its pins replacing the base's of the same name")
     parser.add_argument("--jax-extra", help="replace the jax extra, keeping its pinned version")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="print only these pins")
     args = parser.parse_args(argv)
     try:
-        lines = requirements(args.pyproject, args.jax_extra, args.only)
+        lines = requirements(args.pyproject, args.jax_extra, args.only, args.extra)
     except (OSError, KeyError, ValueError) as e:
         # A docker build must stop here, not go on to install an unpinned set.
         print(f"pyproject_requirements: {e}", file=sys.stderr)

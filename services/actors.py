@@ -60,15 +60,17 @@ class LearnerWorker:
     def pid(self) -> int:
         return os.getpid()
 
+    def devices(self) -> list[str]:
+        from services.devices import device_names
+
+        return device_names()
+
     def inject_fault(self, kind: str) -> None:
         """Fault drills (and tests): ``"nan_gradient"`` makes the next meta-gradient NaN,
         as a numerical blow-up would; the coordinator must skip it and count it."""
         if kind != "nan_gradient":
             raise ValueError(f"unknown fault {kind!r}")
         self._faults.append(kind)
-
-    def devices(self) -> list[str]:
-        return [str(d) for d in jax.devices()]
 
     def accelerators(self) -> dict:
         """The GPUs Ray assigned this learner and what it made visible to JAX."""

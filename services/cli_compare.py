@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from groove_core.evaluation.stats import AGGREGATES
 from services.cli_common import looks_like_run_id
 from services.errors import RuntimeFailure, UsageError, check_writable
 
-AGGREGATES = ("iqm", "mean", "median", "optimality_gap")
 TIE = 1e-9
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from services import config, paths
 from services.cli_common import connect_ray, run_directory, setup_jax_cache
+from services.devices import device_names, summary
 from services.errors import RuntimeFailure, UsageError, logged_failure
 
 
@@ -237,6 +238,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
 
             engine = RayEngine(job, use_gpu)
             _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")
+        _record_devices(client, run_id, engine.learner_devices() if engine is not None else [device_names()])
         hook = None
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
@@ -284,6 +286,21 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             f"{tracker.spool.dir}; send them with: {_sync_command(run_id, uri)}"
         )
     return code
+
+
+def _record_devices(client, run_id: str, per_learner: list[list[str]]) -> None:
+    """Say which devices the learners see, and tag the run with it (and the JAX version)."""
+    import jax
+    from mlflow.entities import RunTag
+
+    line = summary(per_learner)
+    _say(f"groove train: learners see {line}")
+    tags = {"groove.learner_devices": line, "groove.jax_version": jax.__version__,
+            "groove.learner_platforms": ",".join(sorted({n.split(":")[0] for names in per_learner for n in names}))}
+    try:
+        client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+    except Exception as e:  # the store went away since the run was created: the line above still says it
+        _show_warning(f"could not tag the run with its devices: {' '.join(str(e).split())[:200]}", UserWarning, "", 0)
 
 
 def _sync_command(run_id: str, uri: str) -> str:

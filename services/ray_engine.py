@@ -60,6 +60,11 @@ class RayEngine:
         self.timings: dict[str, float] = {}  # seconds of the last step's phases
         self.consistent = True
 
+    def learner_devices(self) -> list[list[str]]:
+        import ray
+
+        return ray.get([a.devices.remote() for a in self.learners])
+
     def new_learner(self, i: int):
         return self._learner_cls.remote(self.job.global_core(), i * self.per_learner, self.per_learner)
 

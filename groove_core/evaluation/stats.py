@@ -12,15 +12,21 @@ import contextlib
 import warnings
 
 import numpy as np
-from rliable import library as rly
-from rliable import metrics
 
-AGGREGATES = {
-    "iqm": metrics.aggregate_iqm,
-    "mean": metrics.aggregate_mean,
-    "median": metrics.aggregate_median,
-    "optimality_gap": metrics.aggregate_optimality_gap,
-}
+# rliable is imported where it is used: the meta-training path (a2c_normalized) must run
+# where it is not installed, e.g. the GPU image of benchmarks/device_check.sh.
+AGGREGATES = ("iqm", "mean", "median", "optimality_gap")
+
+
+def _aggregate_fns():
+    from rliable import metrics
+
+    return {
+        "iqm": metrics.aggregate_iqm,
+        "mean": metrics.aggregate_mean,
+        "median": metrics.aggregate_median,
+        "optimality_gap": metrics.aggregate_optimality_gap,
+    }
 
 
 @contextlib.contextmanager
@@ -66,10 +72,12 @@ def aggregate(scores: np.ndarray, reps: int = 2000, seed: int = 0, ci: float = 0
         for name in AGGREGATES:
             out[name], out[name + "_ci"] = float("nan"), [float("nan"), float("nan")]
         return out
-    names = list(AGGREGATES)
+    from rliable import library as rly
+
+    names, fns = list(AGGREGATES), _aggregate_fns()
 
     def _all(x):
-        return np.array([AGGREGATES[n](x) for n in names])
+        return np.array([fns[n](x) for n in names])
 
     with _seeded_global_rng(seed), warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # arch's RandomState deprecation
@@ -83,6 +91,8 @@ def aggregate(scores: np.ndarray, reps: int = 2000, seed: int = 0, ci: float = 0
 def performance_profile(scores: np.ndarray, taus: np.ndarray, reps: int = 2000, seed: int = 0):
     """Fraction of (run, task) scores above each τ, with stratified-bootstrap CIs:
     ``(profile [len(taus)], ci [2, len(taus)])``."""
+    from rliable import library as rly
+
     scores = np.asarray(scores, np.float64)
     kept = scores[:, ~np.any(np.isnan(scores), axis=0)]
     with _seeded_global_rng(seed):

@@ -89,6 +89,10 @@ def test_smoke_run_is_tracked_and_checkpointed(smoke, store):
     assert run.data.params == config.flat_params(job)  # the whole resolved config
     assert run.data.tags["groove.preset"] == "smoke"
     assert run.data.tags["groove.checkpoint_dir"] == str(ckpt)
+    # Which devices the learners saw: said, and kept as tags.
+    assert "learners see 1 learner × 1 cpu:cpu" in out
+    assert run.data.tags["groove.learner_devices"] == "1 learner × 1 cpu:cpu"
+    assert run.data.tags["groove.learner_platforms"] == "cpu" and run.data.tags["groove.jax_version"] == jax.__version__
     for name in REQUIRED_METRICS:
         steps = [m.step for m in client.get_metric_history(run_id, name)]
         assert steps and set(steps) <= set(range(1, 7)), (name, steps)

@@ -309,7 +309,7 @@ def test_ray_nodes_all_run_the_cuda_image(pyproject, raycluster, rayjob):
 
 
 def test_dockerfiles_install_only_through_pyproject():
-    expected_extra = {"Dockerfile.cpu": None, "Dockerfile.cuda": "cuda12", "Dockerfile.mlflow": None}
+    expected_extra = {"Dockerfile.cpu": None, "Dockerfile.cuda": "cuda", "Dockerfile.mlflow": None}
     for name, extra in expected_extra.items():
         path = DOCKER / name
         text = path.read_text()
@@ -320,10 +320,11 @@ def test_dockerfiles_install_only_through_pyproject():
         gen_args = shlex.split(generate[0].split(">")[0])
         assert gen_args[:2] == ["python", "/tmp/groove-build/pyproject_requirements.py"], name
         assert gen_args[2] == "/tmp/groove-build/pyproject.toml", name
+        assert "--jax-extra" not in gen_args, name
         if extra is None:
-            assert "--jax-extra" not in gen_args, name
-        else:
-            assert gen_args[gen_args.index("--jax-extra") + 1] == extra, name
+            assert "--extra" not in gen_args, name
+        else:  # the image installs what `pip install '.[cuda]'` does
+            assert gen_args[gen_args.index("--extra") + 1] == extra, name
         if name == "Dockerfile.mlflow":
             assert gen_args[gen_args.index("--only") + 1 :] == ["mlflow"]
         else:
@@ -365,6 +366,18 @@ def test_cuda_requirements_differ_from_pyproject_only_in_the_jax_extra(pyproject
     # and fail to resolve only in the CUDA image.
     assert _pin(pyproject, "jaxlib") == version
     assert REQS.requirements(str(ROOT / "pyproject.toml"), only=["mlflow"]) == [f"mlflow=={_pin(pyproject, 'mlflow')}"]
+
+
+def test_the_cuda_extra_is_the_pins_with_cuda_jax_and_nvml(pyproject):
+    """`pip install '.[cuda]'` and the CUDA image: the same jax version with its CUDA 12
+    build, plus nvidia-ml-py for MLflow's GPU system metrics; nothing else changes."""
+    deps = pyproject["project"]["dependencies"]
+    version = _pin(pyproject, "jax")
+    assert f"jax[cuda12]=={version}" in pyproject["project"]["optional-dependencies"]["cuda"]
+    got = REQS.requirements(str(ROOT / "pyproject.toml"), extra="cuda")
+    assert got[: len(deps)] == REQS.requirements(str(ROOT / "pyproject.toml"), jax_extra="cuda12")
+    assert [REQS.requirement_name(r) for r in got[len(deps):]] == ["nvidia-ml-py"]
+    assert re.fullmatch(r"nvidia-ml-py==[0-9.]+", got[-1])
 
 
 @pytest.mark.parametrize(
