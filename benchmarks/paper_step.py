@@ -8,7 +8,9 @@ Figures:
                             every lifetime and the meta-gradient), which dominates a step's compile
   xla_peak_estimate_gib     XLA's memory analysis of that compiled function: argument + output
                             + temporaries − aliased, at the preset's own table size
-  xla_gflop                 its HLO cost analysis (where the backend reports one)
+  xla_gflop_lower_bound     its HLO cost analysis (where the backend reports one); XLA counts
+                            a while loop's body once, not once per trip, so with the scans
+                            over updates, steps and minibatches this is far below the step's FLOPs
   first_step_s, meta_step_s the first meta-step (the smaller jits compile in it) and the mean of
                             the rest (``--steps`` > 1), each a whole `MetaTrainer.step`
   lpg_transitions_per_s     agent env-steps of a meta-step ÷ its time
@@ -19,8 +21,10 @@ Figures:
                             divided by the summed counts: the largest |a − b| / max|a| over
                             η's leaves; ``halves_allclose`` is it at rtol 1e-4 (and finite)
 
-Uniform scoring, so that no antagonists are trained first (the curriculum is not what is
-measured). Runs on `groove_core` and the presets alone: no Ray, MLflow or gymnax.
+Uniform scoring and no A2C-normalised return tracking (``track_normalized_return``
+off), so that no antagonists are trained: at the paper's shape that would be 1,024 A2C
+runs of up to 2,500 updates before the first step, and the curriculum is not what is
+measured. Runs on `groove_core` and the presets alone: no Ray, MLflow or gymnax.
 """
 
 from __future__ import annotations
@@ -83,7 +87,8 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=1, help="meta-steps to run (the first includes small compiles)")
     p.add_argument("--no-halves", action="store_true", help="skip the two-halves gradient check")
     args = p.parse_args(argv)
-    job = config.resolve(args.preset, None, ["curriculum.score=uniform", *args.overrides], {})
+    job = config.resolve(args.preset, None, ["curriculum.score=uniform", "track_normalized_return=false",
+                                             *args.overrides], {})
     cfg = job.core()
     trainer = MetaTrainer(cfg)
     m = cfg.meta
@@ -107,7 +112,7 @@ def main(argv=None) -> None:
         emit("xla_peak_estimate_gib", round(peak / GIB, 3), "GiB", temp_gib=round(mem.temp_size_in_bytes / GIB, 3), **shape)
     flops = _cost(compiled)
     if flops is not None:
-        emit("xla_gflop", round(flops / 1e9, 4), "GFLOP", **shape)
+        emit("xla_gflop_lower_bound", round(flops / 1e9, 4), "GFLOP", **shape)
     del compiled
 
     times = []

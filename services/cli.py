@@ -20,7 +20,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from services import cli_baseline, cli_compare, cli_levels, cli_metatest, cli_sync, cli_train, cli_ui
+    from services import cli_baseline, cli_compare, cli_config, cli_levels, cli_metatest, cli_sync, cli_train, cli_ui
 
     parser = _Parser(prog="groove", description="GROOVE: meta-learned RL update rules.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_metatest.add_export_parser(sub)
     cli_compare.add_parser(sub)
     cli_sync.add_parser(sub)
+    cli_config.add_parser(sub)
     cli_ui.add_parser(sub)
     return parser
 
@@ -46,6 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("groove: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`groove config show | head`): nothing left to say. Point
+        # stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

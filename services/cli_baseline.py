@@ -25,7 +25,9 @@ _CHUNKS = 50  # host-side pieces of the lifetime, so the progress bar moves
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("baseline", help="train A2C or PPO agents on a Grid-World level")
+    p = sub.add_parser("baseline", help="train A2C or PPO agents on a Grid-World level",
+                       description="Train hand-designed agents (A2C or PPO) on a Grid-World level, against its "
+                       "DP optimum; a handcrafted level is trained over its layouts, with their spread.")
     p.add_argument("--algo", required=True, choices=ALGOS, help="the hand-designed update rule")
     p.add_argument("--env", required=True, metavar="gridworld:NAME", help="NAME: dense|sparse|long|longer|long_dense|random|random:SEED")
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="agent seeds trained together (default 1)")

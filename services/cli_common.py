@@ -5,8 +5,11 @@ No command module imports another; what two of them need lives here (`tests/test
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
+import sys
+import warnings
 from pathlib import Path
 
 from services import paths
@@ -41,6 +44,19 @@ def reachable(address: str, timeout: float = 5.0) -> None:
         raise RuntimeFailure(f"Ray cluster at {address} unreachable: {e.strerror or e}") from None
 
 
+def loopback_ray() -> None:
+    """Make a Ray cluster this process starts a loopback one: its node address 127.0.0.1, so
+    every Ray server binds there and no traffic leaves the machine. Ray 2.60's `ray.init`
+    swaps 127.0.0.1 for the machine's routable address unless its single-machine mode is
+    on (`RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`, read when ray is imported; the module
+    constant too, for a ray imported already). Pass ``_node_ip_address="127.0.0.1"`` to
+    `ray.init` as well."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    constants = sys.modules.get("ray._private.ray_constants")
+    if constants is not None:
+        constants.ENABLE_RAY_CLUSTER = False
+
+
 def connect_ray(address: str | None) -> bool:
     """Connect to (or start) Ray; True when this call started it (so it shuts it down)."""
     import ray
@@ -51,17 +67,41 @@ def connect_ray(address: str | None) -> bool:
         reachable(address)
     if ray.is_initialized():
         return False  # e.g. a test session's cluster, or a caller that set one up
+    if address is None:
+        loopback_ray()
     try:
-        if address is None:
-            ray.init(address="local", include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
+        with warnings.catch_warnings():
+            # Ray starts its processes with fork+exec (subprocess), which JAX's at-fork hook
+            # warns about; nothing runs between the fork and the exec, so nothing can deadlock.
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            # Ray's own INFO/WARNING lines (the banner, the token notice) give way to the one below.
+            if address is None:
+                # The embedded cluster is this process's alone: loopback only, never the network.
+                ray.init(address="local", include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
+                         _node_ip_address="127.0.0.1")
+            else:
+                ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
     except ConnectionError as e:
         raise RuntimeFailure(f"Ray cluster at {address or 'local'} unreachable: {' '.join(str(e).split())}") from None
     except Exception as e:  # ray raises RuntimeError/ValueError for auth and version problems
         raise RuntimeFailure(f"could not start or join Ray ({address or 'local'}): {' '.join(str(e).split())[:300]}") from None
+    _say_token_once()
     return True
 
+
+_TOKEN_SAID: list[bool] = []
+
+
+def _say_token_once() -> None:
+    """Where the cluster's token lives, once per process, in one line (Ray 2.60 turns token
+    authentication on by default; `docs/cluster.md` says how clients use it)."""
+    if _TOKEN_SAID or os.environ.get("RAY_AUTH_MODE", "").lower() != "token":
+        return
+    _TOKEN_SAID.append(True)
+    token = os.environ.get("RAY_AUTH_TOKEN_PATH") or str(Path.home() / ".ray" / "auth_token")
+    if os.environ.get("RAY_AUTH_TOKEN"):
+        token = "$RAY_AUTH_TOKEN"
+    print(f"groove: Ray token authentication is on; the cluster token is in {token}", file=sys.stderr, flush=True)
 
 
 def run_directory(ref: str, tracking_uri: str | None, flag: str) -> Path:

@@ -33,7 +33,9 @@ TIE = 1e-9
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("compare", help="compare metatest results of several methods (table and PNG)")
+    p = sub.add_parser("compare", help="compare metatest results of several methods (table and PNG)",
+                       description="Compare `groove metatest` results of several methods on the tasks they share: "
+                       "IQM, mean, median and optimality gap with stratified-bootstrap CIs, and where one beats another.")
     p.add_argument("inputs", nargs="+", metavar="RESULT", help="metatest JSON files or MLflow run ids")
     p.add_argument("--labels", default=None, metavar="L1,L2,...",
                    help="the method of each input, in order (default: each result's method)")
@@ -205,7 +207,10 @@ def plot_comparison(c: dict, path: Path) -> Path:
 
 
 def run(args) -> int:
-
+    # A missing file first: it is the mistake to mend, whatever else is wrong.
+    for ref in args.inputs:
+        if not Path(ref).expanduser().exists() and not looks_like_run_id(ref):
+            raise UsageError(f"{ref}: no such file (and not an MLflow run id)")
     if len(args.inputs) < 2:
         raise UsageError("compare needs at least two results")
     labels = None

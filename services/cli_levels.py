@@ -18,16 +18,21 @@ from services.cli_common import resolve_level
 from services.errors import RuntimeFailure, UsageError, check_writable
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("levels", help="show Grid-World levels and their optimal returns")
+    p = sub.add_parser("levels", help="show Grid-World levels and their optimal returns",
+                       description="Look at Grid-World levels: draw one, write its layout, or compute its "
+                       "exact optimal return by dynamic programming.")
     levels = p.add_subparsers(dest="levels_command", required=True, parser_class=type(p))
 
-    show = levels.add_parser("show", help="draw a level as a PNG picture and/or write it as JSON")
+    show = levels.add_parser("show", help="draw a level as a PNG picture and/or write it as JSON",
+                             description="Draw a level (walls, start, objects) as a PNG and/or write its layout as JSON.")
     _level_args(show)
     show.add_argument("--png", metavar="FILE", help="where to write the picture")
     show.add_argument("--json", metavar="FILE", help="where to write the layout as JSON")
     show.set_defaults(run=run_show)
 
-    opt = levels.add_parser("optimal", help="exact optimal expected return (dynamic programming)")
+    opt = levels.add_parser("optimal", help="exact optimal expected return (dynamic programming)",
+                            description="The exact optimal expected return of a level, by dynamic programming "
+                            "over its states (one JSON line).")
     _level_args(opt)
     opt.set_defaults(run=run_optimal)
 

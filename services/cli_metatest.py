@@ -51,7 +51,7 @@ def add_parser(sub) -> None:
                    "long_dense, heldout, handcrafted; minatar: breakout, …; atari: snake_case games). "
                    "Default: the whole suite; Atari: breakout, pong, space_invaders, ms_pacman, seaquest")
     p.add_argument("--seeds", type=int, default=None, metavar="N",
-                   help=f"agent seeds per environment (default {DEFAULT_SEEDS})")
+                   help="agent seeds per environment (default: " + ", ".join(f"{k} {v}" for k, v in DEFAULT_SEEDS.items()) + ")")
     p.add_argument("--updates", type=int, default=None, metavar="N",
                    help="agent updates per agent, each from 20 steps in every parallel env "
                    "(default: level lifetimes; MinAtar and Atari 100000)")
@@ -78,6 +78,20 @@ def add_parser(sub) -> None:
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     p.add_argument("--json", default=None, metavar="FILE", help="write the result to FILE")
     p.set_defaults(run=run)
+    _show_source_required(p)
+
+
+def _show_source_required(p) -> None:
+    """argparse shows a group that is not required in brackets; the η source is required,
+    unless ``--untrained`` alone asks for the default rule's fresh η: say so in the usage."""
+    import textwrap
+
+    usage = " ".join(p.format_usage().removeprefix("usage: ").split())
+    group = "[--checkpoint DIR | --run-id ID | --eta FILE]"
+    if group in usage:
+        usage = usage.replace(group, "(--checkpoint DIR | --run-id ID | --eta FILE | --untrained)")
+        usage = usage.replace(" [--untrained]", "")
+        p.usage = textwrap.fill(usage, width=88, subsequent_indent=" " * (len(p.prog) + 8), break_on_hyphens=False)
 
 
 def add_export_parser(sub) -> None:

@@ -26,10 +26,10 @@ import time
 import warnings
 from pathlib import Path
 
-from services import config, paths
+from services import paths
 from services.cli_common import connect_ray, run_directory, setup_jax_cache
-from services.devices import device_names, summary
 from services.errors import RuntimeFailure, UsageError, logged_failure
+from services.presets import DEFAULT_PRESET, PRESETS
 
 
 def add_parser(sub) -> None:
@@ -38,7 +38,7 @@ def add_parser(sub) -> None:
         help="meta-train an LPG update rule (Ray, MLflow, orbax checkpoints)",
         description="Meta-train an LPG update rule over a PLR curriculum of Grid-World levels.",
     )
-    p.add_argument("--preset", choices=config.PRESETS, default=None, help="base configuration (default: cpu)")
+    p.add_argument("--preset", choices=PRESETS, default=None, help="base configuration (default: cpu)")
     p.add_argument("--config", metavar="FILE", default=None, help="YAML file of config keys over the preset")
     p.add_argument(
         "-o", "--override", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -79,13 +79,13 @@ class _Plan:
 
 
 def _plan(args) -> _Plan:
-    from services import checkpoints, typed_config
+    from services import checkpoints, config, typed_config
 
     if args.resume is None:
         job = config.resolve(args.preset, args.config, args.overrides, _flags(args))
         if args.checkpoint_dir is not None:
             _check_fresh_dir(Path(args.checkpoint_dir))
-        return _Plan(job, args.preset or config.DEFAULT_PRESET)
+        return _Plan(job, args.preset or DEFAULT_PRESET)
 
     if args.preset is not None or args.config is not None:
         raise UsageError("--resume continues a run with its own config; drop --preset/--config (use -o for run length)")
@@ -123,7 +123,7 @@ def _latest_run_dir(args) -> Path:
     ``experiment`` key, from the flags and overrides over the default preset) whose
     checkpoint directory holds a checkpoint. What a resubmitted job whose driver died
     runs, without knowing the run id."""
-    from services import tracking
+    from services import config, tracking
 
     experiment = config.resolve(None, None, args.overrides, _flags(args)).experiment
     uri = args.tracking_uri or paths.default_tracking_uri()
@@ -152,7 +152,7 @@ def run(args) -> int:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     plan = _plan(args)  # UsageError (2) or a missing checkpoint (1): nothing started yet
     job = plan.job
-    from services import tracking
+    from services import config, tracking
 
     uri = args.tracking_uri or (plan.resume_meta or {}).get("tracking_uri") or paths.default_tracking_uri()
     if paths.sqlite_path(uri) is not None and uri == paths.default_tracking_uri():
@@ -172,8 +172,9 @@ def run(args) -> int:
 
 
 def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
-    from services import checkpoints, tracking
+    from services import checkpoints, config, tracking
     from services.coordinator import Coordinator
+    from services.devices import device_names
 
     job = plan.job
     logged = None
@@ -219,7 +220,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     tracker.log_artifact(artifacts / "config.yaml")
     tracker.log_artifact(artifacts / "checkpoints.txt")
 
-    status, code = "FAILED", 1
+    status, code, final = "FAILED", 1, None
+    hook = None
     stop = threading.Event()
     restore_sigint = _install_sigint(stop)
     try:
@@ -239,7 +241,6 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             engine = RayEngine(job, use_gpu)
             _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")
         _record_devices(client, run_id, engine.learner_devices() if engine is not None else [device_names()])
-        hook = None
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
 
@@ -269,7 +270,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             _say(f"groove train: stopped at meta-step {step}; checkpoint written. Continue with --resume {run_id}")
         else:
             status, code = "FINISHED", 0
-            _say(f"groove train: finished {step} meta-steps; run {run_id}")
+            final = _final_line(step, run_id, uri, hook)
     except (UsageError, RuntimeFailure):
         raise
     except KeyboardInterrupt:
@@ -285,13 +286,33 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} kept in "
             f"{tracker.spool.dir}; send them with: {_sync_command(run_id, uri)}"
         )
+    if final:
+        _say(final)  # the last line: what came out, and what to do next
     return code
+
+
+def _final_line(step: int, run_id: str, uri: str, hook) -> str:
+    best = hook.best() if hook is not None else None
+    if best is None:
+        result = "no validation meta-test (metatest_every 0): the latest checkpoint counts as the best"
+    else:
+        at, agg = best
+        low, high = agg["iqm_ci"]
+        result = f"best validation IQM {agg['iqm']:.3f} [95% CI {low:.3f}, {high:.3f}] at step {at}"
+    store = "" if uri == paths.default_tracking_uri() else f" --tracking-uri {uri}"
+    ui = "groove ui" if uri.startswith("sqlite:") or not store else f"open {uri}"
+    if store and uri.startswith("sqlite:"):
+        ui += store
+    return (f"groove train: finished {step} meta-steps of run {run_id}; {result}. "
+            f"Next: groove metatest --run-id {run_id} --suite gridworld{store}; {ui}")
 
 
 def _record_devices(client, run_id: str, per_learner: list[list[str]]) -> None:
     """Say which devices the learners see, and tag the run with it (and the JAX version)."""
     import jax
     from mlflow.entities import RunTag
+
+    from services.devices import summary
 
     line = summary(per_learner)
     _say(f"groove train: learners see {line}")
@@ -356,7 +377,7 @@ def _install_sigint(stop: threading.Event):
 
 
 class _ProgressBar:
-    """meta-step, steps/s, mean lifetime return, mean regret and ETA (tqdm's own)."""
+    """meta-step, the rate and ETA (tqdm's own), mean lifetime return and mean regret."""
 
     def __init__(self, total: int, initial: int):
         from tqdm import tqdm
@@ -366,16 +387,13 @@ class _ProgressBar:
             dynamic_ncols=True, mininterval=1.0, smoothing=0.1,
         )
         self.ret = self.regret = float("nan")
-        self._t = time.perf_counter()
 
     def update(self, report) -> None:
         m = report.metrics
         self.ret = m.get("lifetime/return", self.ret)
         self.regret = m.get("lifetime/regret", self.regret)
-        self.bar.set_postfix(
-            {"steps/s": f"{1.0 / max(report.seconds, 1e-9):.2f}", "return": f"{self.ret:.3f}", "regret": f"{self.regret:.3f}"},
-            refresh=False,
-        )
+        # One rate: tqdm's own (smoothed steps/s or s/step); the postfix holds the science.
+        self.bar.set_postfix({"return": f"{self.ret:.3f}", "regret": f"{self.regret:.3f}"}, refresh=False)
         self.bar.update(1)
 
     def close(self) -> None:

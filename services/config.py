@@ -34,8 +34,7 @@ from groove_core.metatrain import MetaTrainConfig
 from services import typed_config
 from services.errors import UsageError
 
-PRESETS = ("smoke", "cpu", "paper")
-DEFAULT_PRESET = "cpu"
+from services.presets import DEFAULT_PRESET, PRESETS  # noqa: F401  (re-exported)
 LEARNER_DEVICES = ("auto", "cpu", "gpu")
 LEARNER_BACKENDS = ("auto", "driver", "ray")
 

@@ -40,6 +40,7 @@ class PeriodicMetatest:
         self.cache = cache if cache is not None else BaselineCache()
         self.pending: list[tuple[int, metatest.PendingMetatest]] = []
         self.logged: list[int] = []  # meta-steps whose result reached the tracker
+        self.aggregates: dict[int, dict] = {}  # meta-step -> its validation aggregate
 
     def on_step(self, step: int, eta) -> None:
         self.collect(wait=False)
@@ -76,5 +77,20 @@ class PeriodicMetatest:
         if self.tracker is not None:
             self.tracker.log_metrics(metrics, step)
         if self.validation is not None:
-            self.validation.record(step, agg["iqm"])
+            self.validation.record(step, agg["iqm"], agg["iqm_ci"])
+        self.aggregates[step] = agg
         self.logged.append(step)
+
+    def best(self) -> tuple[int, dict] | None:
+        """``(step, {"iqm", "iqm_ci"})`` of the run's best validated η (the checkpoint
+        retention's choice, over this process and the ones it resumed), or None."""
+        v = self.validation
+        if v is None:
+            if not self.aggregates:
+                return None
+            step = max(self.aggregates, key=lambda s: self.aggregates[s]["iqm"])
+            return step, self.aggregates[step]
+        step = v.best_step()
+        if step is None:
+            return None
+        return step, {"iqm": v.scores[step], "iqm_ci": v.cis.get(step, [float("nan")] * 2)}

@@ -41,12 +41,14 @@ class Validation:
     def __init__(self, directory: Path):
         self.path = Path(directory) / VALIDATION_FILE
         self.scores: dict[int, float] = {}
+        self.cis: dict[int, list[float]] = {}  # each score's 95 % CI, where it came with one
         self.pending: set[int] = set()
         self.keep = KeepSteps()
         if self.path.exists():
             data = json.loads(self.path.read_text())
             self.scores = {int(k): float(v) for k, v in data.get("scores", {}).items()}
             self.pending = {int(s) for s in data.get("pending", [])}
+            self.cis = {int(k): [float(x) for x in v] for k, v in data.get("cis", {}).items()}
         self._update_keep()
 
     def policy(self, max_to_keep: int) -> pp.PreservationPolicy:
@@ -62,9 +64,11 @@ class Validation:
         self.pending.add(int(step))
         self._write()
 
-    def record(self, step: int, score: float) -> bool:
-        """``step`` scored ``score``; returns whether it is now the best."""
+    def record(self, step: int, score: float, ci=None) -> bool:
+        """``step`` scored ``score`` (with its CI ``[low, high]``); returns whether it is now the best."""
         self.scores[int(step)] = float(score)
+        if ci is not None:
+            self.cis[int(step)] = [float(ci[0]), float(ci[1])]
         self.pending.discard(int(step))
         self._write()
         return self.best_step() == int(step)
@@ -83,5 +87,6 @@ class Validation:
         self._update_keep()
         tmp = self.path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps({"scores": {str(k): v for k, v in sorted(self.scores.items())},
+                                   "cis": {str(k): v for k, v in sorted(self.cis.items())},
                                    "pending": sorted(self.pending), "best": self.best_step()}))
         os.replace(tmp, self.path)

@@ -88,9 +88,51 @@ def build(cls, data: dict, prefix: str = ""):
         key = prefix + unknown[0]
         if key in RENAMED:
             raise UsageError(f"config key {key!r} was replaced by {RENAMED[key]}")
-        raise UsageError(f"unknown config key {key!r}")
+        raise UsageError(f"unknown config key {key!r}{_did_you_mean(unknown[0], fields, prefix)}")
     kwargs = {name: _coerce(data[name], hints[name], prefix + name) for name in data}
     return cls(**kwargs)
+
+
+def _did_you_mean(name: str, fields, prefix: str) -> str:
+    """``"; did you mean 'prefix.close'?"`` for the nearest field names, or ``""``."""
+    import difflib
+
+    close = difflib.get_close_matches(name, list(fields), n=2, cutoff=0.6)
+    if not close:
+        return ""
+    return "; did you mean " + " or ".join(repr(prefix + c) for c in close) + "?"
+
+
+def describe(cls, default, current, prefix: str = "") -> list[tuple[str, str, Any, Any]]:
+    """``(dotted key, type, default, current)`` for every leaf field of the dataclass
+    ``cls``, where ``default`` and ``current`` are instances of it."""
+    rows = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp, d, c = hints[f.name], getattr(default, f.name), getattr(current, f.name)
+        if dataclasses.is_dataclass(tp):
+            rows += describe(tp, d, c, prefix + f.name + ".")
+        else:
+            rows.append((prefix + f.name, _type_text(tp), d, c))
+    return rows
+
+
+def _type_text(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join("None" if a is type(None) else _type_text(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        inner = f"{_type_text(args[0])}, ..." if len(args) == 2 and args[1] is Ellipsis else ", ".join(map(_type_text, args))
+        return f"[{inner}]"
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in typing.get_args(tp))
+    return _type_name(tp)
+
+
+def to_dict_value(v):
+    """A leaf value as plain JSON (tuples as lists)."""
+    return [to_dict_value(x) for x in v] if isinstance(v, tuple) else v
 
 
 def to_dict(obj) -> dict:

@@ -24,11 +24,15 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 def ray_cluster():
     """The one real local Ray cluster of the test session, started by the first test
     that needs it."""
+    from services.cli_common import loopback_ray
+
+    loopback_ray()
     import ray
 
     # Short path: Ray's unix sockets live under it (a 107-byte limit).
     temp_dir = tempfile.mkdtemp(prefix="groove-ray-", dir="/tmp")
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False,
+             _node_ip_address="127.0.0.1")  # loopback only: tests send no traffic to another address
     try:
         yield ray
     finally:

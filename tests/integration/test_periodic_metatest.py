@@ -36,6 +36,10 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     ckpt = Checkpointer(tmp_path / "ckpt")
     assert ckpt.steps() == sorted({best, 8})
     assert ckpt.validation.best_step() == best and ckpt.select("best") == best and ckpt.select("latest") == 8
+    # The last line says the best validation IQM, its CI and step.
+    last = out.strip().splitlines()[-1]
+    low, high = lows[best], highs[best]
+    assert f"best validation IQM {scores[best]:.3f} [95% CI {low:.3f}, {high:.3f}] at step {best}" in last, last
 
 
 def test_metatest_keys_are_validated(capsys):
