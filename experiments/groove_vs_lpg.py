@@ -41,7 +41,6 @@ import numpy as np
 
 SCORES = {"groove": "algorithmic_regret", "lpg": "uniform", "pvl": "positive_value_loss", "l1": "l1_value_loss",
           "optimal_regret": "optimal_regret"}
-LABELS = {"groove": "GROOVE", "lpg": "LPG", "pvl": "PVL", "l1": "L1", "optimal_regret": "Optimal regret"}
 DEFAULT_ARMS = "groove:3,lpg:3,pvl:1,l1:1,optimal_regret:1"
 FULL = {"preset": "cpu", "validation": ["metatest_levels=32", "metatest_seeds=2", "metatest_updates=null"],
         "heldout": (64, 2, None), "handcrafted": (8, 1, None), "mazes": (16, 2, None), "minatar": (2, 1000)}
@@ -204,11 +203,10 @@ def summarise(out: pathlib.Path, arms: dict[str, int]) -> dict:
 
 
 def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
-    import matplotlib
+    from services import figures as fig_style
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = fig_style.pyplot()
+    label, color = fig_style.label, fig_style.color
     files = []
     arms = list(report["arms"])
     sets = ("heldout", "handcrafted", "mazes", "minatar")
@@ -220,12 +218,15 @@ def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
             cis = np.array([report["arms"][arm][s][metric + "_ci"] for s in sets]).T
             x = np.arange(len(sets)) + (j - (len(arms) - 1) / 2) * 0.8 / len(arms)
             ax.errorbar(x, vals, yerr=[np.subtract(vals, cis[0]), np.subtract(cis[1], vals)], fmt="o", capsize=3,
-                        label=LABELS[arm])
+                        label=label(arm), color=color(arm, j))
         ax.set_xticks(range(len(sets)), sets)
-        ax.axhline(1.0 if metric == "iqm" else 0.0, color="grey", lw=0.8, ls="--")
+        if metric == "iqm":
+            fig_style.a2c_line(ax)
+        else:
+            ax.axhline(0.0, color="grey", lw=0.8, ls="--")
         ax.set_title(title)
     axes[0].legend(fontsize=8)
-    files += _save(fig, out / "groove_vs_lpg_aggregates")
+    files += fig_style.save(fig, out / "groove_vs_lpg_aggregates")
 
     # The paper's Figure 5: the distribution of A2C-normalised scores on the held-out set,
     # the fraction of (run, task) scores above τ, with 95 % stratified-bootstrap bands.
@@ -236,15 +237,15 @@ def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
     for arm in arms:
         m = np.asarray(report["arms"][arm]["heldout_matrix"], np.float64)
         profile, ci = stats.performance_profile(m, taus, reps=1000)
-        line, = ax.plot(taus, profile, label=LABELS[arm])
-        ax.fill_between(taus, ci[0], ci[1], color=line.get_color(), alpha=0.3, lw=0)
-    ax.axvline(1.0, color="grey", lw=0.8, ls="--")
-    ax.text(1.01, 0.95, "A2C = 1", color="grey", fontsize=8, va="top")
+        c = color(arm, arms.index(arm))
+        ax.plot(taus, profile, label=label(arm), color=c)
+        fig_style.band(ax, taus, ci[0], ci[1], c)
+    fig_style.a2c_line(ax, horizontal=False)
     ax.set_xlabel("A2C-normalised score τ")
     ax.set_ylabel("fraction of scores > τ")
     ax.set_title("Held-out levels")
     ax.legend(fontsize=8)
-    files += _save(fig, out / "groove_vs_lpg_heldout_distribution")
+    files += fig_style.save(fig, out / "groove_vs_lpg_heldout_distribution")
 
     games = list(report["arms"][arms[0]]["minatar"]["per_game"])
     fig, ax = plt.subplots(figsize=(6.5, 3.4))
@@ -252,28 +253,15 @@ def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
     for j, arm in enumerate(arms):
         per = report["arms"][arm]["minatar"]["per_game"]
         x = np.arange(len(games)) + (j - (len(arms) - 1) / 2) * width
-        ax.bar(x, [per[g]["mean"] for g in games], width, label=LABELS[arm])
+        ax.bar(x, [per[g]["mean"] for g in games], width, label=label(arm), color=color(arm, j))
         for xi, g in zip(x, games):
             ax.plot([xi] * len(per[g]["runs"]), per[g]["runs"], "k.", ms=3)
-    ax.axhline(1.0, color="grey", lw=0.8, ls="--")
-    ax.text(-0.45, 1.03, "A2C = 1", color="grey", fontsize=8, ha="left", va="bottom")
+    fig_style.a2c_line(ax)
     ax.set_xticks(range(len(games)), games)
     ax.set_ylabel("A2C-normalised return (runs as dots)")
     ax.set_title("MinAtar, 1,000 agent updates (the paper: 100k)")
     ax.legend(fontsize=8)
-    files += _save(fig, out / "groove_vs_lpg_minatar")
-    return files
-
-
-def _save(fig, stem: pathlib.Path) -> list[pathlib.Path]:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    files = []
-    for ext in ("png", "svg"):
-        files.append(stem.with_suffix(f".{ext}"))
-        fig.savefig(files[-1], dpi=150)
-    plt.close(fig)
+    files += fig_style.save(fig, out / "groove_vs_lpg_minatar")
     return files
 
 

@@ -166,13 +166,11 @@ def format_comparison(c: dict) -> str:
 
 
 def plot_comparison(c: dict, path: Path) -> Path:
-    import matplotlib
+    """The aggregates with their CIs, and the per-task scores; PNG (150 dpi) and SVG."""
+    from services import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = figures.pyplot()
     methods = list(c["methods"])
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n_tasks = len(c["tasks"])
     fig = plt.figure(figsize=(max(10, 0.25 * n_tasks * len(methods) + 2), 6.5))
     grid = fig.add_gridspec(2, len(AGGREGATES), height_ratios=[1, 1.3])
@@ -180,10 +178,10 @@ def plot_comparison(c: dict, path: Path) -> Path:
         ax = fig.add_subplot(grid[0, j])
         for i, m in enumerate(methods):
             v, (lo, hi) = c["methods"][m][k], c["methods"][m][k + "_ci"]
-            ax.barh(i, hi - lo, left=lo, height=0.6, color=colours[i % len(colours)], alpha=0.6)
+            ax.barh(i, hi - lo, left=lo, height=0.6, color=figures.color(m, i), alpha=0.6)
             ax.plot([v, v], [i - 0.3, i + 0.3], color="k", lw=1.5)
-        ax.set_yticks(range(len(methods)), methods if j == 0 else [""] * len(methods))
-        ax.set_title(k.replace("_", " "), fontsize=10)
+        ax.set_yticks(range(len(methods)), [figures.label(m) for m in methods] if j == 0 else [""] * len(methods))
+        ax.set_title(k.replace("_", " ") + " (95% CI)", fontsize=10)
         ax.tick_params(labelsize=8)
     ax = fig.add_subplot(grid[1, :])
     width = 0.8 / len(methods)
@@ -191,16 +189,13 @@ def plot_comparison(c: dict, path: Path) -> Path:
     for i, m in enumerate(methods):
         v = c["methods"][m]
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, v["per_task"], width, yerr=v["per_task_se"],
-               label=m, color=colours[i % len(colours)], alpha=0.85, error_kw={"lw": 0.6})
-    ax.axhline(1.0, color="k", lw=0.6, ls=":")
+               label=figures.label(m), color=figures.color(m, i), alpha=0.85, error_kw={"lw": 0.6})
+    figures.a2c_line(ax)
     ax.set_xticks(x, c["tasks"], rotation=90, fontsize=7 if n_tasks > 20 else 9)
-    ax.set_ylabel("normalised score")
+    ax.set_ylabel("A2C-normalised score")
     ax.legend(fontsize=8)
-    fig.suptitle(f"{c['suite']}: {' vs '.join(methods)} over {n_tasks} tasks", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    fig.suptitle(f"{c['suite']}: {' vs '.join(figures.label(m) for m in methods)} over {n_tasks} tasks", fontsize=11)
+    return figures.save(fig, path)[0]
 
 
 # -- the command --------------------------------------------------------------------------------

@@ -190,9 +190,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         # A job submitted with --working-dir runs in a copy without .git (Ray leaves it
         # out): the submitter can pass the commit as GROOVE_GIT_COMMIT (docs/cluster.md).
         commit = tracking.git_commit() or os.environ.get("GROOVE_GIT_COMMIT") or None
-        tags = {"groove.preset": plan.preset, "groove.format_version": str(checkpoints.FORMAT_VERSION)}
-        if commit:
-            tags["mlflow.source.git.commit"] = commit
+        tags = {"groove.preset": plan.preset, "groove.format_version": str(checkpoints.FORMAT_VERSION),
+                **tracking.source_tags(commit)}
         run_name = f"{plan.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
         try:
             run_id = tracking.start_run(client, job.experiment, run_name, tags, config.flat_params(job), artifact_location)
@@ -222,6 +221,11 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
 
     status, code, final = "FAILED", 1, None
     hook = None
+    system = None
+    if job.system_metrics_every_s:
+        from services.system_metrics import SystemMetrics, next_step
+
+        system = SystemMetrics(tracker, job.system_metrics_every_s, next_step(logged))
     stop = threading.Event()
     restore_sigint = _install_sigint(stop)
     try:
@@ -244,7 +248,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
 
-            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation)
+            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation, artifact_dir=artifacts)
             _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
         coord = Coordinator(job, checkpointer, tracker, meta, artifacts, engine=engine, metatest_hook=hook)
         try:
@@ -280,6 +284,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         raise logged_failure("training", e, ckpt_dir / "error.log") from None
     finally:
         restore_sigint()
+        if system is not None:
+            system.close()
         owed = _close_tracker(tracker, status, job.tracking_wait_s if status == "FINISHED" else 0.0, uri)
     if owed:
         raise RuntimeFailure(

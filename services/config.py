@@ -72,6 +72,9 @@ class TrainJobConfig(MetaTrainConfig):
     # At the end of a run, how long to wait for a tracking store that does not answer
     # before leaving what it is owed in the run's spool (`groove sync` sends it later).
     tracking_wait_s: float = 300.0
+    # Seconds between samples of the driver machine's CPU, memory and GPU use (MLflow's
+    # system metrics); 0: none.
+    system_metrics_every_s: float = 10.0
 
     # -- derived ---------------------------------------------------------------------
 
@@ -102,6 +105,7 @@ _SERVICE_FIELDS = tuple(
 RESUMABLE_FIELDS = (
     "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels", "num_scorers",
     "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates", "tracking_wait_s",
+    "system_metrics_every_s",
 )
 
 
@@ -244,6 +248,8 @@ def validate(cfg: TrainJobConfig) -> None:
         raise UsageError(f"config key 'seed' must be in [0, 2**32), got {cfg.seed}")
     if cfg.top_levels < 0:
         raise UsageError(f"config key 'top_levels' must be >= 0, got {cfg.top_levels}")
+    if cfg.system_metrics_every_s < 0:
+        raise UsageError(f"config key 'system_metrics_every_s' must be >= 0, got {cfg.system_metrics_every_s}")
     if cfg.tracking_wait_s < 0:
         raise UsageError(f"config key 'tracking_wait_s' must be >= 0, got {cfg.tracking_wait_s}")
     if cfg.metatest_every < 0:

@@ -28,6 +28,7 @@ import numpy as np
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
 from services import checkpoints
 from services.config import TrainJobConfig
+from services.raw_series import RawSeries
 
 
 @dataclass
@@ -121,6 +122,11 @@ class Coordinator:
                 self.tracker.log_artifact(out, f"levels/step_{step:06d}")
         return step
 
+    def _upload_series(self, raw: RawSeries) -> None:
+        path = raw.snapshot() if self.tracker is not None else None
+        if path is not None:
+            self.tracker.log_artifact(path, "series")
+
     # -- the loop ---------------------------------------------------------------------
 
     def run(
@@ -140,17 +146,25 @@ class Coordinator:
         if self.metatest is not None and engine.step_count == 0:
             self.metatest.on_step(0, engine.eta)  # the untrained η's validation point
         window = _Window(self.trainer.transitions_per_step())
+        raw = RawSeries(self.artifact_dir / "series", engine.step_count)
+        first = True
         try:
             while engine.step_count < job.max_steps and not stop.is_set():
                 t0 = time.perf_counter()
                 metrics = engine.step()
                 step = engine.step_count
                 dt = time.perf_counter() - t0
-                window.add(metrics, dt)
+                raw.add(step, metrics)
+                if first and self.tracker is not None:
+                    # A process's first step compiles: its time is its own series, not a rate.
+                    self.tracker.log_metrics({"throughput/first_step_s": dt}, step)
+                window.add(metrics, 0.0 if first else dt)
+                first = False
                 if self.tracker is not None and (step % job.log_every == 0 or step == job.max_steps):
                     self.tracker.log_metrics(window.flush(), step)
                 if step % job.checkpoint_every == 0:
                     self.checkpoint()
+                    self._upload_series(raw)
                 if self.metatest is not None:
                     self.metatest.on_step(step, engine.eta)
                 if on_step is not None:
@@ -162,6 +176,7 @@ class Coordinator:
                 self.tracker.log_metrics(window.flush(), engine.step_count)
             if self.last_saved != engine.step_count and getattr(engine, "consistent", True):
                 self.checkpoint()
+            self._upload_series(raw)
             self.checkpointer.wait()
             if self.metatest is not None and engine.step_count >= job.max_steps:
                 self.metatest.collect(wait=True)  # the run's last meta-test points
@@ -176,23 +191,28 @@ class _Window:
         self.transitions = transitions_per_step
         self._rows: dict[str, list[float]] = {}
         self.steps = 0
+        self.timed = 0
         self.seconds = 0.0
 
     def add(self, metrics: dict, seconds: float) -> None:
+        """One step's metrics; ``seconds`` 0 leaves the step out of the rates (the first
+        step of a process, which compiles)."""
         for k, v in metrics.items():
             v = float(v)
             if math.isfinite(v):
                 self._rows.setdefault(k, []).append(v)
         self.steps += 1
-        self.seconds += seconds
+        if seconds > 0:
+            self.timed += 1
+            self.seconds += seconds
 
     def flush(self) -> dict:
         out = {k: float(np.mean(v)) for k, v in self._rows.items()}
         if self.seconds > 0:
-            out["throughput/meta_steps_per_s"] = self.steps / self.seconds
-            out["throughput/env_steps_per_s"] = self.steps * self.transitions / self.seconds
-            out["throughput/seconds_per_step"] = self.seconds / self.steps
-        self._rows, self.steps, self.seconds = {}, 0, 0.0
+            out["throughput/meta_steps_per_s"] = self.timed / self.seconds
+            out["throughput/env_steps_per_s"] = self.timed * self.transitions / self.seconds
+            out["throughput/seconds_per_step"] = self.seconds / self.timed
+        self._rows, self.steps, self.timed, self.seconds = {}, 0, 0, 0.0
         return out
 
 

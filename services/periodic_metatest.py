@@ -18,6 +18,8 @@ ones are collected so the last point is not lost; a stopped run drops them.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 
 from services import metatest
@@ -26,8 +28,10 @@ from groove_core.evaluation.suites import Budget, validation_name
 
 
 class PeriodicMetatest:
-    def __init__(self, job, tracker, executor=None, cache: BaselineCache | None = None, validation=None):
+    def __init__(self, job, tracker, executor=None, cache: BaselineCache | None = None, validation=None,
+                 artifact_dir=None):
         self.every = job.metatest_every
+        self.artifact_dir = Path(artifact_dir) / "validation" if artifact_dir is not None else None
         self.rule = job.lpg
         self.tracker = tracker
         self.validation = validation  # a `retention.Validation`: where the scores go
@@ -80,6 +84,34 @@ class PeriodicMetatest:
             self.validation.record(step, agg["iqm"], agg["iqm_ci"])
         self.aggregates[step] = agg
         self.logged.append(step)
+        if self.artifact_dir is not None and self.tracker is not None:
+            for path in self._write_artifacts(step, result):
+                self.tracker.log_artifact(path, "validation")
+
+    def _write_artifacts(self, step: int, result: dict) -> list[Path]:
+        """This meta-test's result as JSON, and the validation IQM over the steps so far
+        (with its 95 % CI band) as a figure."""
+        from services import figures
+        from services.metatest import write_json
+
+        self.artifact_dir.mkdir(parents=True, exist_ok=True)
+        out = self.artifact_dir / f"step_{step:06d}.json"
+        write_json(out, result)
+        scores = self.validation.scores if self.validation is not None else {s: a["iqm"] for s, a in self.aggregates.items()}
+        cis = self.validation.cis if self.validation is not None else {s: a["iqm_ci"] for s, a in self.aggregates.items()}
+        steps = sorted(scores)
+        plt = figures.pyplot()
+        fig, ax = plt.subplots(figsize=(5.5, 3.4))
+        ax.plot(steps, [scores[s] for s in steps], marker="o", color="tab:red", label="validation IQM")
+        banded = [s for s in steps if s in cis]
+        if banded:
+            figures.band(ax, banded, [cis[s][0] for s in banded], [cis[s][1] for s in banded], "tab:red")
+        figures.a2c_line(ax)
+        ax.set_xlabel("meta-step")
+        ax.set_ylabel("A2C-normalised return (IQM, 95% CI)")
+        ax.set_title(f"Validation: {len(self.request.envs)} levels of the training distribution", fontsize=10)
+        ax.legend(fontsize=8)
+        return [out, *figures.save(fig, self.artifact_dir / "validation_iqm.png")]
 
     def best(self) -> tuple[int, dict] | None:
         """``(step, {"iqm", "iqm_ci"})`` of the run's best validated η (the checkpoint

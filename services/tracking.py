@@ -78,12 +78,30 @@ def connect(uri: str):
     if db is not None and not db.parent.is_dir():
         raise RuntimeFailure(f"MLflow tracking URI {uri}: directory {db.parent} does not exist")
     _check_listening(uri)
+    # A sqlite store created here gets its `Default` experiment at creation, with the
+    # artifact root the store is opened with: the working directory's ./mlruns unless
+    # told otherwise. Point it beside the database (an existing store keeps its own).
+    fresh = db is not None and not db.exists()
+    saved = os.environ.get(_ARTIFACT_ROOT_ENV)
+    if fresh:
+        os.environ[_ARTIFACT_ROOT_ENV] = (db.parent / "mlartifacts").as_uri()
     try:
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
     except Exception as e:  # mlflow raises many kinds: connection, store, URI errors
         raise RuntimeFailure(f"MLflow tracking URI {uri} unreachable: {_one_line(e)}") from None
+    finally:
+        if fresh:
+            if saved is None:
+                os.environ.pop(_ARTIFACT_ROOT_ENV, None)
+            else:
+                os.environ[_ARTIFACT_ROOT_ENV] = saved
     return client
+
+
+# What MLflow 3.18 opens a sqlite store with when no artifact root is given
+# (`mlflow.tracking._tracking_service.utils._get_sqlalchemy_store`).
+_ARTIFACT_ROOT_ENV = "_MLFLOW_SERVER_ARTIFACT_ROOT"
 
 
 def _check_listening(uri: str, timeout: float = 5.0) -> None:
@@ -115,13 +133,35 @@ def _one_line(e: BaseException, limit: int = 240) -> str:
     return text[:limit].rsplit(" ", 1)[0] + " …"
 
 
+# MLflow 3's UI opens an experiment in its GenAI view (traces, judges, prompts) unless the
+# experiment says it holds model development; groove's experiments are training runs.
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+
+
 def experiment_id(client, name: str, artifact_location: str | None = None) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         if exp.lifecycle_stage == "deleted":
             raise RuntimeFailure(f"MLflow experiment {name!r} is deleted; restore it or pick another --experiment")
+        if "mlflow.experimentKind" not in exp.tags:
+            for k, v in EXPERIMENT_KIND.items():
+                client.set_experiment_tag(exp.experiment_id, k, v)
         return exp.experiment_id
-    return client.create_experiment(name, artifact_location=artifact_location)
+    return client.create_experiment(name, artifact_location=artifact_location, tags=EXPERIMENT_KIND)
+
+
+def source_tags(commit: str | None) -> dict[str, str]:
+    """What the UI's "Source" shows: the entry point, the kind of run, and the commit."""
+    import getpass
+
+    tags = {"mlflow.source.name": "groove train", "mlflow.source.type": "JOB" if os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") else "LOCAL"}  # set in a `ray job submit` driver
+    try:
+        tags["mlflow.user"] = getpass.getuser()
+    except Exception:  # no user name in a bare container
+        pass
+    if commit:
+        tags["mlflow.source.git.commit"] = commit
+    return tags
 
 
 class Tracker:

@@ -11,16 +11,15 @@ from services.baseline_cache import as_array
 
 
 def write_plots(result: dict, directory: str | Path) -> list[Path]:
-    """curves.png (mean learning curve per environment), scores.png (the distribution of
-    per-environment scores, with the 75 % line) and, when there is one, profile.png."""
-    import matplotlib
+    """curves (mean learning curve per environment), scores (the distribution of
+    per-environment scores, with the 75 % line) and, when there is one, profile; each as
+    PNG (150 dpi) and SVG."""
+    from services import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = figures.pyplot()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    suite, method = result["suite"], result["method"]
+    suite, method = result["suite"], figures.label(result["method"])
     out = []
 
     names = list(result["envs"])[:16]  # a readable page; the JSON holds every curve
@@ -35,7 +34,7 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     fig.suptitle(f"{suite}: training-episode return vs agent updates ({method})", fontsize=10)
-    out.append(_save(fig, directory / f"{suite}_curves.png"))
+    out += figures.save(fig, directory / f"{suite}_curves.png")
 
     means = {n: float(np.mean(as_array(e["normalized"]))) for n, e in result["envs"].items()}
     finite = {n: m for n, m in means.items() if math.isfinite(m)}
@@ -44,8 +43,11 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     if vals.size:
         a1.hist(vals, bins=min(30, max(5, vals.size // 2)), color="tab:blue", alpha=0.8)
         a2.bar(np.arange(vals.size), vals, color=np.where(vals < 0.75, "tab:red", "tab:blue"))
-    for ax in (a1, a2):
-        ax.axvline(0.75, color="k", ls="--", lw=1) if ax is a1 else ax.axhline(0.75, color="k", ls="--", lw=1)
+    a1.axvline(0.75, color="k", ls="--", lw=1, label="75% of A2C")
+    a2.axhline(0.75, color="k", ls="--", lw=1, label="75% of A2C")
+    figures.a2c_line(a1, horizontal=False)
+    figures.a2c_line(a2)
+    a2.legend(fontsize=7, loc="upper left")
     a1.set_xlabel("score (mean over seeds)")
     a1.set_ylabel("environments")
     a2.set_xlabel("environments, sorted")
@@ -54,26 +56,17 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     if "fraction_below_75" in result and result["fraction_below_75"]["fraction"] is not None:
         title += f": {result['fraction_below_75']['fraction']:.0%} of levels under 75% of A2C"
     fig.suptitle(title, fontsize=10)
-    out.append(_save(fig, directory / f"{suite}_scores.png"))
+    out += figures.save(fig, directory / f"{suite}_scores.png")
 
     prof = result.get("performance_profile")
     if prof:
         fig, ax = plt.subplots(figsize=(4.5, 3.2))
         taus, p, ci = np.array(prof["taus"]), as_array(prof["profile"]), np.array(prof["ci"], np.float64)
-        ax.plot(taus, p)
-        ax.fill_between(taus, ci[0], ci[1], alpha=0.3)
+        ax.plot(taus, p, color="tab:blue")
+        figures.band(ax, taus, ci[0], ci[1], "tab:blue")
         ax.set_xlabel("score τ")
         ax.set_ylabel("fraction of runs > τ")
         ax.set_title(f"{suite} performance profile ({method})", fontsize=10)
-        out.append(_save(fig, directory / f"{suite}_profile.png"))
+        out += figures.save(fig, directory / f"{suite}_profile.png")
     return out
 
-
-def _save(fig, path: Path) -> Path:
-    """Lay ``fig`` out, write it to ``path``, close it."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path

@@ -30,7 +30,7 @@ from mlflow_server import MlflowServer
 
 STEPS = 24
 # Logged at every meta-step (log_every 1); other series are per level or per checkpoint.
-EVERY_STEP = ("meta/loss", "meta/grad_norm", "throughput/meta_steps_per_s")
+EVERY_STEP = ("meta/loss", "meta/grad_norm", "lifetime/ended")
 
 
 @pytest.fixture

@@ -36,6 +36,25 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     ckpt = Checkpointer(tmp_path / "ckpt")
     assert ckpt.steps() == sorted({best, 8})
     assert ckpt.validation.best_step() == best and ckpt.select("best") == best and ckpt.select("latest") == 8
+    # A run that reads well in the UI: each meta-test's JSON and the IQM-over-steps figure,
+    # the raw per-step series, system metrics, the compile step apart, the source, and an
+    # experiment that opens in the machine-learning view.
+    arts = {a.path for a in client.list_artifacts(run.info.run_id, "validation")}
+    assert {f"validation/step_{s:06d}.json" for s in (0, 2, 4, 6, 8)} | {
+        "validation/validation_iqm.png", "validation/validation_iqm.svg"} <= arts, arts
+    local = tmp_path / "art"
+    client.download_artifacts(run.info.run_id, "series", str(local))
+    from services.raw_series import read
+
+    raw = read(local / "series" / "raw_metrics.jsonl.gz")
+    assert [r["step"] for r in raw] == list(range(1, 9)) and "meta/loss" in raw[0]["metrics"]
+    data = client.get_run(run.info.run_id).data
+    assert data.metrics["system/cpu_utilization_percentage"] >= 0 and "system/system_memory_usage_megabytes" in data.metrics
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "throughput/first_step_s")] == [1]
+    assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "throughput/seconds_per_step")) == list(range(2, 9))
+    assert data.tags["mlflow.source.name"] == "groove train" and data.tags["mlflow.source.type"] == "LOCAL"
+    exp = client.get_experiment(run.info.experiment_id)
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
     # The last line says the best validation IQM, its CI and step.
     last = out.strip().splitlines()[-1]
     low, high = lows[best], highs[best]

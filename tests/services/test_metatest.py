@@ -165,8 +165,12 @@ def test_table_and_plots(gridworld, tmp_path):
     table = metatest.format_table(r)
     assert "heldout_018" in table and "iqm" in table and "levels under 75% of A2C" in table
     files = metatest.write_plots(r, tmp_path)
-    assert [f.name for f in files] == ["gridworld_curves.png", "gridworld_scores.png", "gridworld_profile.png"]
-    for f in files:
+    assert [f.name for f in files] == [f"gridworld_{n}.{x}" for n in ("curves", "scores", "profile") for x in ("png", "svg")]
+
+    with Image.open(files[0]) as im:  # fit for a paper: 150 dpi PNG beside the SVG
+        assert round(im.info["dpi"][0]) == 150
+    assert files[1].read_text().lstrip().startswith("<?xml")
+    for f in files[::2]:
         assert Image.open(f).size[0] > 100
 
 
