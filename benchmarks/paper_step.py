@@ -30,7 +30,6 @@ measured. Runs on `groove_core` and the presets alone: no Ray, MLflow or gymnax.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import resource
 import sys
 import time

@@ -87,9 +87,9 @@ def _show_source_required(p) -> None:
     import textwrap
 
     usage = " ".join(p.format_usage().removeprefix("usage: ").split())
-    group = "[--checkpoint DIR | --run-id ID | --eta FILE]"
+    group = "[--checkpoint DIR | --run-id ID | --eta FILE | --model URI]"
     if group in usage:
-        usage = usage.replace(group, "(--checkpoint DIR | --run-id ID | --eta FILE | --untrained)")
+        usage = usage.replace(group, "(--checkpoint DIR | --run-id ID | --eta FILE | --model URI | --untrained)")
         usage = usage.replace(" [--untrained]", "")
         p.usage = textwrap.fill(usage, width=88, subsequent_indent=" " * (len(p.prog) + 8), break_on_hyphens=False)
 
@@ -113,6 +113,8 @@ def _source_args(p, eta_file: bool) -> None:
     g.add_argument("--run-id", metavar="ID", help="a training run's MLflow run id")
     if eta_file:
         g.add_argument("--eta", metavar="FILE", help="a file written by `groove export-eta`")
+    g.add_argument("--model", metavar="URI", help="a registered η: models:/NAME@ALIAS (e.g. models:/groove-eta@best) "
+                   "or models:/NAME/VERSION")
     p.add_argument("--which", default="best", metavar="best|latest|STEP",
                    help="which checkpoint of the run: the best on its validation set (the default; the "
                         "latest when none was validated), the latest, or a meta-step")
@@ -201,9 +203,28 @@ def _run_checkpoint_dir(run_id: str, uri: str | None, root: Path) -> Path:
     return Path(tag)
 
 
+def _model_source(args):
+    import tempfile
+
+    from services import metatest, registry, tracking
+
+    if not args.model.startswith("models:/"):
+        raise UsageError(f"--model {args.model}: expected models:/NAME@ALIAS or models:/NAME/VERSION")
+    uri = args.tracking_uri or paths.default_tracking_uri()
+    tracking.connect(uri)
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = registry.download_eta(args.model, uri, Path(tmp))
+        except Exception as e:
+            raise RuntimeFailure(f"--model {args.model}: {' '.join(str(e).split())[:200]}") from None
+        return metatest.load_eta_file(path)
+
+
 def load_source(args):
     from services import metatest
 
+    if getattr(args, "model", None) is not None:
+        return _model_source(args)
     if getattr(args, "eta", None) is not None:
         path = Path(args.eta).expanduser()
         if not path.is_file():
@@ -234,7 +255,7 @@ def run(args) -> int:
     source = load_source(args)
     if source is None:
         if not args.untrained:
-            raise UsageError("name the η to test: --checkpoint DIR, --run-id ID or --eta FILE (or --untrained)")
+            raise UsageError("name the η to test: --checkpoint DIR, --run-id ID, --eta FILE or --model URI (or --untrained)")
         source = _default_source()
     if args.untrained:
         try:

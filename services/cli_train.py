@@ -275,6 +275,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         else:
             status, code = "FINISHED", 0
             final = _final_line(step, run_id, uri, hook)
+            if job.registry_model:
+                _register_eta(client, uri, run_id, ckpt_dir, artifacts, job.registry_model)
     except (UsageError, RuntimeFailure):
         raise
     except KeyboardInterrupt:
@@ -328,6 +330,31 @@ def _record_devices(client, run_id: str, per_learner: list[list[str]]) -> None:
         client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
     except Exception as e:  # the store went away since the run was created: the line above still says it
         _show_warning(f"could not tag the run with its devices: {' '.join(str(e).split())[:200]}", UserWarning, "", 0)
+
+
+def _register_eta(client, uri: str, run_id: str, ckpt_dir: Path, artifacts: Path, name: str) -> None:
+    """The run's best and latest η as versions of the registered model ``name`` (aliases
+    best, latest). A failure here costs the run nothing: its checkpoints hold both η."""
+    from groove_core.portable import export_eta
+    from services import metatest, registry
+
+    try:
+        files, by_step = {}, {}
+        for alias in registry.ALIASES:
+            src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
+            if src.step not in by_step:
+                path = artifacts / f"eta_step{src.step:06d}.groove"
+                info = src.describe()
+                info.update(tracking_uri=uri, experiment=src.experiment)
+                export_eta(path, src.rule, src.eta, info)
+                by_step[src.step] = path
+            files[alias] = (by_step[src.step], artifacts / "config.yaml")
+        versions = registry.register(client, uri, run_id, name, files)
+    except Exception as e:  # the store, or the registry, refused: the checkpoints still hold η
+        _show_warning(f"η not registered as {name!r}: {' '.join(str(e).split())[:200]}; "
+                      f"groove export-eta --run-id {run_id} writes it", UserWarning, "", 0)
+        return
+    _say("groove train: registered η as " + ", ".join(f"models:/{name}@{a} (version {v})" for a, v in versions.items()))
 
 
 def _sync_command(run_id: str, uri: str) -> str:

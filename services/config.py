@@ -75,6 +75,9 @@ class TrainJobConfig(MetaTrainConfig):
     # Seconds between samples of the driver machine's CPU, memory and GPU use (MLflow's
     # system metrics); 0: none.
     system_metrics_every_s: float = 10.0
+    # The MLflow registered model the run's best and latest η are registered under, with
+    # the aliases best and latest ("": none).
+    registry_model: str = "groove-eta"
 
     # -- derived ---------------------------------------------------------------------
 
@@ -105,7 +108,7 @@ _SERVICE_FIELDS = tuple(
 RESUMABLE_FIELDS = (
     "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels", "num_scorers",
     "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates", "tracking_wait_s",
-    "system_metrics_every_s",
+    "system_metrics_every_s", "registry_model",
 )
 
 

@@ -39,6 +39,8 @@ os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 # A tracking server makes set_terminated print "View run … at: URL" lines; groove says where the run is itself.
 os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+# ... and draws progress bars for every artifact download; groove's own lines say what happens.
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 SPOOL_NAME = METRICS_NAME
 WAIT_RETRY_S = 2.0  # how often a closing tracker knocks on a store that does not answer

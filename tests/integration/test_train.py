@@ -291,3 +291,34 @@ def test_a_bare_console_run_is_quiet_and_ends_with_what_to_do_next(tmp_path):
     run_id = re.search(r"MLflow run ([0-9a-f]{32})", proc.stdout).group(1)
     assert last.startswith(f"groove train: finished 2 meta-steps of run {run_id}; ")
     assert f"Next: groove metatest --run-id {run_id} --suite gridworld; groove ui" in last
+
+
+def test_eta_is_a_registered_model_that_trains_agents(smoke, store, tmp_path, trainer):
+    """The run's η in the Model Registry (aliases best and last), read back by
+    `groove export-eta --model` and `groove metatest --model`, and as a pyfunc that trains
+    an agent: input an env name and agent updates, output the agent's return."""
+    import mlflow
+
+    from groove_core.portable import load_eta
+
+    uri, client = store
+    run_id, ckpt, out = smoke
+    assert "registered η as models:/groove-eta@best" in out
+    (version,) = client.search_model_versions(f"run_id='{run_id}'")  # best and last are one checkpoint here
+    model = f"models:/groove-eta/{version.version}"
+    code = main(["export-eta", "--model", model, "--tracking-uri", uri, "--out", str(tmp_path / "eta.groove")])
+    assert code == 0
+    _, eta = load_eta(tmp_path / "eta.groove")
+    want = final_state(ckpt, trainer).state.eta
+    for a, b in zip(jax.tree.leaves(eta), jax.tree.leaves(want)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    code = main(["metatest", "--model", model, "--tracking-uri", uri, "--suite", "gridworld", "--envs", "dense",
+                 "--seeds", "1", "--updates", "3", "--in-process", "--no-mlflow", "--json", str(tmp_path / "m.json")])
+    assert code == 0 and (tmp_path / "m.json").exists()
+
+    mlflow.set_tracking_uri(uri)
+    pyfunc = mlflow.pyfunc.load_model(model)
+    got = pyfunc.predict([{"env": "dense", "updates": 4, "seed": 0}, {"env": "breakout", "updates": 2, "seed": 0}])
+    assert len(got) == 2 and all(np.isfinite(got))
+    with pytest.raises(Exception, match="no suite has an environment 'nowhere'"):
+        pyfunc.predict([{"env": "nowhere", "updates": 1, "seed": 0}])

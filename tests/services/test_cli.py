@@ -42,7 +42,7 @@ def test_metatest_usage_shows_the_eta_source_as_required():
     from services.cli import build_parser
 
     metatest = build_parser()._subparsers._group_actions[0].choices["metatest"]
-    assert "(--checkpoint DIR | --run-id ID | --eta FILE | --untrained)" in " ".join(metatest.format_usage().split())
+    assert "(--checkpoint DIR | --run-id ID | --eta FILE | --model URI | --untrained)" in " ".join(metatest.format_usage().split())
     assert "{'gridworld'" not in metatest.format_help()  # defaults read as values, not a dict
 
 
