@@ -106,10 +106,19 @@ class Coordinator:
         return self.engine.step_count
 
     def start_from_checkpoint(self) -> int:
-        # Validation scores still pending in the process that stopped will not arrive.
-        self.checkpointer.validation.forget_pending()
-        restored = self.checkpointer.restore(checkpoints.abstract_state(self.job))
+        # Validation scores still pending in the process that stopped will not arrive:
+        # meta-test those checkpoints again (they were kept while pending), so that no
+        # validated step is lost to an interruption.
+        validation = self.checkpointer.validation
+        lost = sorted(validation.pending)
+        validation.forget_pending()
+        abstract = checkpoints.abstract_state(self.job)
+        restored = self.checkpointer.restore(abstract)
         self.engine.start(restored.state)
+        if self.metatest is not None:
+            for step in lost:
+                if step in self.checkpointer.steps():
+                    self.metatest.launch(step, self.checkpointer.restore(abstract, step=step).state.eta)
         return restored.step
 
     def checkpoint(self) -> int:

@@ -49,13 +49,17 @@ class PeriodicMetatest:
     def on_step(self, step: int, eta) -> None:
         self.collect(wait=False)
         if self.every and step % self.every == 0:
-            pending = metatest.submit_metatest(
-                [self.request], self.rule, jax.device_get(eta), self.executor, self.cache,
-                info={"source": {"meta_step": step}},
-            )
-            self.pending.append((step, pending))
-            if self.validation is not None:
-                self.validation.expect(step)
+            self.launch(step, eta)
+
+    def launch(self, step: int, eta) -> None:
+        """Start the meta-test of ``eta``, the η of meta-step ``step``; returns at once."""
+        pending = metatest.submit_metatest(
+            [self.request], self.rule, jax.device_get(eta), self.executor, self.cache,
+            info={"source": {"meta_step": step}},
+        )
+        self.pending.append((step, pending))
+        if self.validation is not None:
+            self.validation.expect(step)
 
     def collect(self, wait: bool) -> None:
         """Log every finished meta-test (all of them, waiting, when ``wait``)."""

@@ -5,6 +5,8 @@ kept however many later ones are written."""
 
 import math
 
+import pytest
+
 from mlflow import MlflowClient
 
 from cli_checks import run_cli
@@ -68,3 +70,31 @@ def test_metatest_keys_are_validated(capsys):
     assert code == 2 and "metatest_every" in err
     code, _, err = run_cli(capsys, "train", "--preset", "smoke", "-o", "metatest_seeds=0")
     assert code == 2 and "metatest_seeds" in err
+
+
+def test_a_validation_lost_with_its_process_is_run_again_on_resume(capsys, tmp_path):
+    """A process that stopped before its meta-test of step 2 came back leaves step 2
+    pending; the resumed run meta-tests that checkpoint again, so the score is not lost."""
+    import json
+
+    uri = paths.sqlite_uri(tmp_path / "mlflow.db")
+    ckpt = tmp_path / "ckpt"
+    small = ["-o", "checkpoint_every=2", "-o", "checkpoints_to_keep=5", "-o", "metatest_every=2", "-o", "metatest_levels=2",
+             "-o", "metatest_seeds=1", "-o", "metatest_updates=4"]
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--tracking-uri", uri, "--checkpoint-dir", str(ckpt),
+                           "--max-steps", "4", *small)
+    assert code == 0, err[-2000:]
+    record = ckpt / "validation.json"
+    data = json.loads(record.read_text())
+    lost = data["scores"].pop("2")  # as if the process had died before this result arrived
+    data["pending"] = [2]
+    record.write_text(json.dumps(data))
+    client = MlflowClient(uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("groove-smoke").experiment_id])
+    code, _, err = run_cli(capsys, "train", "--resume", str(ckpt), "--max-steps", "6")
+    assert code == 0, err[-2000:]
+    after = json.loads(record.read_text())
+    assert after["pending"] == [] and set(after["scores"]) == {"0", "2", "4", "6"}
+    assert after["scores"]["2"] == pytest.approx(lost)  # the same η, the same levels and seeds
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "validation/gridworld_iqm")]
+    assert sorted(steps) == [0, 2, 4, 6]  # step 2 once: the store kept the first, and a step is not logged twice
