@@ -80,7 +80,10 @@ def run(args) -> int:
     _check(uri, args.port)
     # Its own session, so stopping it stops every process it started, and nothing else.
     proc = subprocess.Popen(server_command(uri, args.port), env=server_env(), start_new_session=True)
-    print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port} (Ctrl-C to stop)", flush=True)
+    # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
+    # "mlflow.workflowType"); this query opens the model-training view, runs first.
+    print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?workflowType=machine_learning "
+          "(Ctrl-C to stop)", flush=True)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         code = proc.wait()

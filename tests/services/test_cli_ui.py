@@ -4,6 +4,7 @@ then stopped with Ctrl-C (SIGINT) — which must take the server's processes wit
 from __future__ import annotations
 
 import contextlib
+import json
 import io
 import shutil
 import signal
@@ -42,6 +43,17 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
     run_id = client.create_run(exp).info.run_id
     (tmp_path / "config.yaml").write_text("seed: 7\n")
     client.log_artifact(run_id, str(tmp_path / "config.yaml"))
+    from mlflow.entities import Metric
+
+    client.log_batch(run_id, metrics=[Metric("meta/loss", 1.0 / s, 0, s) for s in range(1, 4)])
+    # A registered η, as a finished run leaves it (services.registry).
+    from groove_core.lpg.rule import LPGRule
+    from groove_core.portable import export_eta, untrained_eta
+    from services import registry
+
+    rule = LPGRule(hidden=8)
+    eta_file = export_eta(tmp_path / "eta.groove", rule, untrained_eta(rule, 0), {"method": "lpg"})
+    versions = registry.register(client, uri, run_id, "groove-eta", {"best": (eta_file, tmp_path / "config.yaml")})
 
     port = free_port()
     exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
@@ -63,13 +75,23 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
         # The run's artifact, read from its file location (no proxying, nothing in cwd).
         status, body = get(f"{base}/get-artifact?path=config.yaml&run_uuid={run_id}")
         assert status == 200 and body == b"seed: 7\n"
+        # What the UI's pages read: the run, a metric's history, the artifact list, the model.
+        api = f"{base}/api/2.0/mlflow"
+        run = json.loads(get(f"{api}/runs/get?run_id={run_id}")[1])["run"]
+        assert run["info"]["run_id"] == run_id
+        history = json.loads(get(f"{api}/metrics/get-history?run_id={run_id}&metric_key=meta/loss")[1])["metrics"]
+        assert sorted(m["step"] for m in history) == [1, 2, 3]
+        files = json.loads(get(f"{api}/artifacts/list?run_id={run_id}")[1])["files"]
+        assert "config.yaml" in {f["path"] for f in files}
+        mv = json.loads(get(f"{api}/registered-models/alias?name=groove-eta&alias=best")[1])["model_version"]
+        assert str(mv["version"]) == str(versions["best"]) and mv["run_id"] == run_id
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert f"http://127.0.0.1:{port}" in out and "Traceback" not in err
+    assert f"http://127.0.0.1:{port}/#/experiments?workflowType=machine_learning" in out and "Traceback" not in err
     with socket.socket() as s:  # nothing listens there any more (TIME_WAIT aside)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
