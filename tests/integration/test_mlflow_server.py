@@ -1,8 +1,8 @@
 """`groove train` against a real ``mlflow server`` on 127.0.0.1 that dies and comes back.
 
 - Refused at the start when the server is down: exit 1, one line, before Ray or JAX work.
-- Killed mid-run and started again ~8 s later (the outage may span the run's end, where
-  the run waits for it): the run arrives whole, with FINISHED.
+- Killed mid-run and started again only once the run has ended and waits for it (the
+  outage spans the end): the run arrives whole, with FINISHED, and exits 0.
 - Down past the end-of-run wait: exit 1 with one line naming the spool and `groove
   sync`; after the server is back, `groove sync` sends the rest, and a second call
   sends nothing.
@@ -110,7 +110,7 @@ def test_a_server_down_at_the_start_is_refused_in_one_line(server, tmp_path):
     assert f"MLflow tracking URI {server.uri} unreachable: connection refused" in line
 
 
-def test_a_server_killed_mid_run_and_restarted_gets_the_whole_run(server, tmp_path):
+def test_a_server_killed_mid_run_and_back_after_the_run_ended_gets_the_whole_run(server, tmp_path):
     outage = {}
 
     def watcher(out: Capture):
@@ -123,13 +123,15 @@ def test_a_server_killed_mid_run_and_restarted_gets_the_whole_run(server, tmp_pa
             time.sleep(0.2)
         server.kill()
         outage["start"] = time.monotonic()
-        time.sleep(8)
+        # Down until the run has ended and waits for it: the outage spans the end.
+        out.wait_for(r"waiting up to 300 s", 300)
+        time.sleep(3)
         server.start()
         outage["end"] = time.monotonic()
 
     code, out, err = train_while(server.uri, tmp_path, watcher)
     assert code == 0, err
-    assert server.starts == 2 and outage["end"] - outage["start"] >= 8
+    assert server.starts == 2 and "MLflow unreachable" in out and "waiting up to 300 s" in out
     run_id = run_id_of(out)
     assert_whole(server.uri, run_id)
     ckpt = tmp_path / "ckpt"
