@@ -245,10 +245,17 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             engine = RayEngine(job, use_gpu)
             _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")
         _record_devices(client, run_id, engine.learner_devices() if engine is not None else [device_names()])
+        registrar = None
+        if job.registry_model:
+            from services.registry import RunRegistrar
+
+            registrar = RunRegistrar(client, uri, run_id, job.registry_model, job.lpg, artifacts,
+                                     artifacts / "config.yaml")
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
 
-            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation, artifact_dir=artifacts)
+            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation, artifact_dir=artifacts,
+                                    on_new_best=_best_registrar(registrar))
             _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
         coord = Coordinator(job, checkpointer, tracker, meta, artifacts, engine=engine, metatest_hook=hook)
         try:
@@ -275,8 +282,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         else:
             status, code = "FINISHED", 0
             final = _final_line(step, run_id, uri, hook)
-            if job.registry_model:
-                _register_eta(client, uri, run_id, ckpt_dir, artifacts, job.registry_model)
+            if registrar is not None:
+                _register_eta(registrar, ckpt_dir)
     except (UsageError, RuntimeFailure):
         raise
     except KeyboardInterrupt:
@@ -332,29 +339,36 @@ def _record_devices(client, run_id: str, per_learner: list[list[str]]) -> None:
         _show_warning(f"could not tag the run with its devices: {' '.join(str(e).split())[:200]}", UserWarning, "", 0)
 
 
-def _register_eta(client, uri: str, run_id: str, ckpt_dir: Path, artifacts: Path, name: str) -> None:
-    """The run's best and latest η as versions of the registered model ``name`` (aliases
-    best, latest). A failure here costs the run nothing: its checkpoints hold both η."""
-    from groove_core.portable import export_eta
-    from services import metatest, registry
+def _register_eta(registrar, ckpt_dir: Path) -> None:
+    """The run's best and last η as versions of its registered model (aliases best, last).
+    A failure here costs the run nothing: its checkpoints hold both η."""
+    from services import metatest
 
+    done = []
     try:
-        files, by_step = {}, {}
-        for alias in registry.ALIASES:
+        for alias in ("best", "last"):
             src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
-            if src.step not in by_step:
-                path = artifacts / f"eta_step{src.step:06d}.groove"
-                info = src.describe()
-                info.update(tracking_uri=uri, experiment=src.experiment)
-                export_eta(path, src.rule, src.eta, info)
-                by_step[src.step] = path
-            files[alias] = (by_step[src.step], artifacts / "config.yaml")
-        versions = registry.register(client, uri, run_id, name, files)
+            done.append((alias, registrar.register(alias, src.step, src.eta, {"method": src.method})))
     except Exception as e:  # the store, or the registry, refused: the checkpoints still hold η
-        _show_warning(f"η not registered as {name!r}: {' '.join(str(e).split())[:200]}; "
-                      f"groove export-eta --run-id {run_id} writes it", UserWarning, "", 0)
+        _show_warning(f"η not registered as {registrar.name!r}: {' '.join(str(e).split())[:200]}; "
+                      f"groove export-eta --run-id {registrar.run_id} writes it", UserWarning, "", 0)
         return
-    _say("groove train: registered η as " + ", ".join(f"models:/{name}@{a} (version {v})" for a, v in versions.items()))
+    _say("groove train: registered η as " + ", ".join(f"models:/{registrar.name}@{a} (version {v})" for a, v in done))
+
+
+def _best_registrar(registrar):
+    """The validation hook's callback: a new best η is registered at once (alias best)."""
+    if registrar is None:
+        return None
+
+    def on_new_best(step: int, eta) -> None:
+        try:
+            registrar.register("best", step, eta)
+        except Exception as e:  # the end of the run tries again
+            _show_warning(f"could not register the new best η (step {step}): {' '.join(str(e).split())[:200]}",
+                          UserWarning, "", 0)
+
+    return on_new_best
 
 
 def _sync_command(run_id: str, uri: str) -> str:

@@ -29,7 +29,8 @@ from groove_core.evaluation.suites import Budget, validation_name
 
 class PeriodicMetatest:
     def __init__(self, job, tracker, executor=None, cache: BaselineCache | None = None, validation=None,
-                 artifact_dir=None):
+                 artifact_dir=None, on_new_best=None):
+        self.on_new_best = on_new_best  # (step, η) when a validated η becomes the run's best
         self.every = job.metatest_every
         self.artifact_dir = Path(artifact_dir) / "validation" if artifact_dir is not None else None
         self.rule = job.lpg
@@ -42,7 +43,7 @@ class PeriodicMetatest:
                                              level_dist=job.levels)
         self.executor = executor if executor is not None else metatest.RayExecutor()
         self.cache = cache if cache is not None else BaselineCache()
-        self.pending: list[tuple[int, metatest.PendingMetatest]] = []
+        self.pending: list[tuple[int, metatest.PendingMetatest, object]] = []  # (step, its meta-test, η or None)
         self.logged: list[int] = []  # meta-steps whose result reached the tracker
         self.aggregates: dict[int, dict] = {}  # meta-step -> its validation aggregate
 
@@ -57,21 +58,23 @@ class PeriodicMetatest:
             [self.request], self.rule, jax.device_get(eta), self.executor, self.cache,
             info={"source": {"meta_step": step}},
         )
-        self.pending.append((step, pending))
+        self.pending.append((step, pending, jax.device_get(eta) if self.on_new_best else None))
         if self.validation is not None:
             self.validation.expect(step)
 
     def collect(self, wait: bool) -> None:
         """Log every finished meta-test (all of them, waiting, when ``wait``)."""
         still = []
-        for step, pending in self.pending:
+        for step, pending, eta in self.pending:
             if wait or pending.ready():
-                self._log(step, pending.result()["gridworld"])
+                if self._log(step, pending.result()["gridworld"]) and self.on_new_best is not None:
+                    self.on_new_best(step, eta)
             else:
-                still.append((step, pending))
+                still.append((step, pending, eta))
         self.pending = still
 
-    def _log(self, step: int, result: dict) -> None:
+    def _log(self, step: int, result: dict) -> bool:
+        """Log one result; whether its η is now the run's best."""
         agg = result["aggregate"]
         metrics = {
             "validation/gridworld_iqm": agg["iqm"],
@@ -84,13 +87,13 @@ class PeriodicMetatest:
             metrics["validation/gridworld_fraction_below_75"] = result["fraction_below_75"]
         if self.tracker is not None:
             self.tracker.log_metrics(metrics, step)
-        if self.validation is not None:
-            self.validation.record(step, agg["iqm"], agg["iqm_ci"])
+        best = self.validation.record(step, agg["iqm"], agg["iqm_ci"]) if self.validation is not None else False
         self.aggregates[step] = agg
         self.logged.append(step)
         if self.artifact_dir is not None and self.tracker is not None:
             for path in self._write_artifacts(step, result):
                 self.tracker.log_artifact(path, "validation")
+        return best
 
     def _write_artifacts(self, step: int, result: dict) -> list[Path]:
         """This meta-test's result as JSON, and the validation IQM over the steps so far

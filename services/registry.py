@@ -121,6 +121,30 @@ def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Pa
     return out
 
 
+class RunRegistrar:
+    """One run's registrations: ``register(alias, step, eta)`` exports the η of ``step``
+    once, logs it as a model version once, and points ``alias`` at that version. The
+    validation hook calls it for ``best`` whenever the best changes; the end of the run
+    for ``best`` and ``last``."""
+
+    def __init__(self, client, uri: str, run_id: str, name: str, rule, directory: Path, config_file: Path):
+        self.client, self.uri, self.run_id, self.name, self.rule = client, uri, run_id, name, rule
+        self.directory, self.config_file = Path(directory), Path(config_file)
+        self.versions: dict[int, str] = {}  # meta-step -> model version
+
+    def register(self, alias: str, step: int, eta, info: dict | None = None) -> str:
+        from groove_core.portable import export_eta
+
+        if step not in self.versions:
+            path = export_eta(self.directory / f"eta_step{step:06d}.groove", self.rule, eta,
+                              {"run_id": self.run_id, "step": int(step), "tracking_uri": self.uri, **(info or {})})
+            self.versions[step] = register(self.client, self.uri, self.run_id, self.name,
+                                           {alias: (path, self.config_file)})[alias]
+        else:
+            self.client.set_registered_model_alias(self.name, alias, self.versions[step])
+        return self.versions[step]
+
+
 def download_eta(model_uri: str, tracking_uri: str, directory: Path) -> Path:
     """The portable η file of a registered (or logged) groove model, downloaded."""
     import mlflow

@@ -57,6 +57,19 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     assert data.tags["mlflow.source.name"] == "groove train" and data.tags["mlflow.source.type"] == "LOCAL"
     exp = client.get_experiment(run.info.experiment_id)
     assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    # The best validated η is registered (as it becomes the best, and again at the end),
+    # and the alias best points at it; last at the final η.
+    best_version = client.get_model_version_by_alias("groove-eta", "best")
+    last_version = client.get_model_version_by_alias("groove-eta", "last")
+    assert best_version.run_id == last_version.run_id == run.info.run_id
+    from groove_core.portable import read_eta_file
+
+    from services import registry
+
+    for alias, step in (("best", best), ("last", 8)):
+        (tmp_path / alias).mkdir()
+        eta_file = registry.download_eta(f"models:/groove-eta@{alias}", uri, tmp_path / alias)
+        assert read_eta_file(eta_file)[0]["source"]["step"] == step
     # The last line says the best validation IQM, its CI and step.
     last = out.strip().splitlines()[-1]
     low, high = lows[best], highs[best]
