@@ -131,6 +131,18 @@ def looks_like_run_id(ref: str) -> bool:
     return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
 
 
+def register_run(registrar, ckpt_dir: Path) -> list[tuple[str, str]]:
+    """Register a run's best and last η (`services.registry.RunRegistrar`); ``[(alias, version)]``.
+    What `groove train` does at the end of a run, and `groove sync` when the store was away then."""
+    from services import metatest
+
+    done = []
+    for alias in ("best", "last"):
+        src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
+        done.append((alias, registrar.register(alias, src.step, src.eta, {"method": src.method})))
+    return done
+
+
 def resolve_level(name: str, seed: int | None):
     """``(level, seed)`` for a command-line level name; UsageError for anything else."""
     from groove_core.envs.levels import HANDCRAFTED_SPECS, parse_level

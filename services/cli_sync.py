@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from services import paths
-from services.cli_common import run_directory
+from services.cli_common import register_run, run_directory
 from services.errors import RuntimeFailure, UsageError
 
 
@@ -70,7 +70,27 @@ def run(args) -> int:
         raise RuntimeFailure(f"MLflow at {uri}: {owed.describe()} still unsent ({tracker.last_error}); "
                              f"kept in {directory}, run groove sync again")
     dropped = queued - tracker.sent
+    registered = _register(client, uri, run_id, directory, spool)
     print(f"groove sync: run {run_id}: sent {tracker.sent} metric values"
           + (f" ({dropped} already in the store)" if dropped else "")
-          + (f"; marked {status}" if status else ""), flush=True)
+          + (f"; marked {status}" if status else "")
+          + (f"; registered η as {registered}" if registered else ""), flush=True)
     return 0
+
+
+def _register(client, uri: str, run_id: str, directory: Path, spool) -> str | None:
+    """The registration the run's end could not make (its store was away), if it owes one."""
+    name = spool.owed_registration()
+    if name is None:
+        return None
+    from services import metatest
+    from services.registry import RunRegistrar
+
+    rule = metatest.load_checkpoint(directory, "latest").rule
+    registrar = RunRegistrar(client, uri, run_id, name, rule, directory / "artifacts", directory / "artifacts" / "config.yaml")
+    try:
+        done = register_run(registrar, directory)
+    except Exception as e:
+        raise RuntimeFailure(f"could not register run {run_id}'s η as {name!r}: {' '.join(str(e).split())[:200]}") from None
+    spool.registered()
+    return ", ".join(f"models:/{name}@{a} (version {v})" for a, v in done)

@@ -27,7 +27,7 @@ import warnings
 from pathlib import Path
 
 from services import paths
-from services.cli_common import connect_ray, run_directory, setup_jax_cache
+from services.cli_common import connect_ray, register_run, run_directory, setup_jax_cache
 from services.errors import RuntimeFailure, UsageError, logged_failure
 from services.presets import DEFAULT_PRESET, PRESETS
 
@@ -341,18 +341,18 @@ def _record_devices(client, run_id: str, per_learner: list[list[str]]) -> None:
 
 def _register_eta(registrar, ckpt_dir: Path) -> None:
     """The run's best and last η as versions of its registered model (aliases best, last).
-    A failure here costs the run nothing: its checkpoints hold both η."""
-    from services import metatest
+    A failure here costs the run nothing: its checkpoints hold both η, and the spool says
+    `groove sync` still owes the registration."""
+    from services.spool import Spool
 
-    done = []
     try:
-        for alias in ("best", "last"):
-            src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
-            done.append((alias, registrar.register(alias, src.step, src.eta, {"method": src.method})))
+        done = register_run(registrar, ckpt_dir)
     except Exception as e:  # the store, or the registry, refused: the checkpoints still hold η
+        Spool(ckpt_dir).owe_registration(registrar.name)
         _show_warning(f"η not registered as {registrar.name!r}: {' '.join(str(e).split())[:200]}; "
-                      f"groove export-eta --run-id {registrar.run_id} writes it", UserWarning, "", 0)
+                      f"`groove sync {registrar.run_id}` registers it later", UserWarning, "", 0)
         return
+    Spool(ckpt_dir).registered()
     _say("groove train: registered η as " + ", ".join(f"models:/{registrar.name}@{a} (version {v})" for a, v in done))
 
 

@@ -21,6 +21,8 @@ read η from such a model.
 
 from __future__ import annotations
 
+import contextlib
+import os
 from pathlib import Path
 
 ETA_ARTIFACT = "eta"
@@ -97,7 +99,11 @@ def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Pa
     the aliases; returns alias → version."""
     import mlflow
 
-    mlflow.set_tracking_uri(uri)
+    with fluent_uri(uri):
+        return _register(client, run_id, name, files, mlflow)
+
+
+def _register(client, run_id: str, name: str, files, mlflow) -> dict[str, str]:
     try:
         client.get_registered_model(name)
     except Exception:
@@ -113,7 +119,7 @@ def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Pa
                     artifacts={ETA_ARTIFACT: str(eta_file), CONFIG_ARTIFACT: str(config_file)},
                     pip_requirements=[], input_example=None,
                 )
-            mv = client.create_model_version(name, source=info.model_uri, run_id=run_id,
+            mv = client.create_model_version(name, source=info.model_uri, run_id=run_id, model_id=info.model_id,
                                              tags={"groove.alias_at_creation": alias})
             versions[eta_file] = mv.version
         client.set_registered_model_alias(name, alias, versions[eta_file])
@@ -145,12 +151,31 @@ class RunRegistrar:
         return self.versions[step]
 
 
+@contextlib.contextmanager
+def fluent_uri(uri: str):
+    """MLflow's fluent API (log_model, download_artifacts) pointed at ``uri`` for a block,
+    then put back: `mlflow.set_tracking_uri` also sets ``$MLFLOW_TRACKING_URI``, which would
+    otherwise become this process's default store."""
+    import mlflow
+
+    saved_env, saved = os.environ.get("MLFLOW_TRACKING_URI"), mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    try:
+        yield
+    finally:
+        mlflow.set_tracking_uri(saved)
+        if saved_env is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = saved_env
+
+
 def download_eta(model_uri: str, tracking_uri: str, directory: Path) -> Path:
     """The portable η file of a registered (or logged) groove model, downloaded."""
     import mlflow
 
-    mlflow.set_tracking_uri(tracking_uri)
-    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(directory)))
+    with fluent_uri(tracking_uri):
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(directory)))
     found = [p for p in local.rglob("*.groove")]
     if not found:
         raise ValueError(f"{model_uri} holds no groove η file (not a groove model)")

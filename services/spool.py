@@ -6,6 +6,7 @@ neither a crash nor an outage that outlasts the run loses any of it:
     unsent_metrics.jsonl    metric rows, one JSON object per line (oldest first)
     unsent_artifacts.jsonl  files or directories still to upload, and where to
     unsent_status.json      the status the run ended with, when the store never heard it
+    unregistered_eta.json   the registered model its η was not registered under (the store was away)
     tracking.json           the run id and the tracking URI, so `groove sync` needs neither
     .tracker.lock           held (flock) by the one live tracker of the run
 
@@ -26,6 +27,7 @@ from services.errors import RuntimeFailure
 METRICS_NAME = "unsent_metrics.jsonl"
 ARTIFACTS_NAME = "unsent_artifacts.jsonl"
 STATUS_NAME = "unsent_status.json"
+REGISTRY_NAME = "unregistered_eta.json"
 RECORD_NAME = "tracking.json"
 
 Row = tuple  # (key, value, timestamp_ms, step)
@@ -71,6 +73,7 @@ class Spool:
         self.artifacts = self.dir / ARTIFACTS_NAME
         self.status = self.dir / STATUS_NAME
         self.record = self.dir / RECORD_NAME
+        self.registry = self.dir / REGISTRY_NAME
         self._lock_file = None
 
     def acquire(self) -> None:
@@ -90,7 +93,19 @@ class Spool:
             self._lock_file = None
 
     def owes(self) -> bool:
-        return any(p.exists() for p in (self.metrics, self.artifacts, self.status))
+        return any(p.exists() for p in (self.metrics, self.artifacts, self.status, self.registry))
+
+    def owe_registration(self, name: str) -> None:
+        _replace(self.registry, json.dumps({"name": name}))
+
+    def owed_registration(self) -> str | None:
+        try:
+            return json.loads(self.registry.read_text())["name"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def registered(self) -> None:
+        self.registry.unlink(missing_ok=True)
 
     # -- metric rows ------------------------------------------------------------------
 

@@ -166,7 +166,11 @@ def test_an_outage_past_the_wait_is_one_line_then_groove_sync_sends_the_rest(ser
         assert main(["sync", run_id, "--tracking-uri", server.uri]) == 0
     sent = int(re.search(r"sent (\d+) metric values", first.getvalue()).group(1))
     assert sent > 0 and "marked FINISHED" in first.getvalue()
+    assert "registered η as models:/groove-eta@best" in first.getvalue()  # the registration the run's end owed
     assert_whole(server.uri, run_id)
+    from mlflow import MlflowClient
+
+    assert MlflowClient(server.uri).get_model_version_by_alias("groove-eta", "last").run_id == run_id
     again = io.StringIO()
     with contextlib.redirect_stdout(again):
         assert main(["sync", "--checkpoint-dir", str(ckpt)]) == 0
