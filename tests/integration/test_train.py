@@ -316,9 +316,14 @@ def test_eta_is_a_registered_model_that_trains_agents(smoke, store, tmp_path, tr
                  "--seeds", "1", "--updates", "3", "--in-process", "--no-mlflow", "--json", str(tmp_path / "m.json")])
     assert code == 0 and (tmp_path / "m.json").exists()
 
-    mlflow.set_tracking_uri(uri)
-    pyfunc = mlflow.pyfunc.load_model(model)
+    from services.registry import fluent_uri
+
+    with fluent_uri(uri):  # not mlflow.set_tracking_uri: it would set $MLFLOW_TRACKING_URI for later tests
+        pyfunc = mlflow.pyfunc.load_model(model)
     got = pyfunc.predict([{"env": "dense", "updates": 4, "seed": 0}, {"env": "breakout", "updates": 2, "seed": 0}])
     assert len(got) == 2 and all(np.isfinite(got))
     with pytest.raises(Exception, match="no suite has an environment 'nowhere'"):
         pyfunc.predict([{"env": "nowhere", "updates": 1, "seed": 0}])
+    import os
+
+    assert os.environ.get("MLFLOW_TRACKING_URI") != uri  # the registry left the process's default alone
