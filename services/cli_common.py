@@ -139,7 +139,7 @@ def register_run(registrar, ckpt_dir: Path) -> list[tuple[str, str]]:
     done = []
     for alias in ("best", "last"):
         src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
-        done.append((alias, registrar.register(alias, src.step, src.eta, {"method": src.method})))
+        done.append((alias, registrar.register(alias, src.step, src.rule, src.eta, {"method": src.method})))
     return done
 
 

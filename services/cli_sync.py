@@ -83,11 +83,9 @@ def _register(client, uri: str, run_id: str, directory: Path, spool) -> str | No
     name = spool.owed_registration()
     if name is None:
         return None
-    from services import metatest
     from services.registry import RunRegistrar
 
-    rule = metatest.load_checkpoint(directory, "latest").rule
-    registrar = RunRegistrar(client, uri, run_id, name, rule, directory / "artifacts", directory / "artifacts" / "config.yaml")
+    registrar = RunRegistrar(client, uri, run_id, name, directory / "artifacts", directory / "artifacts" / "config.yaml")
     try:
         done = register_run(registrar, directory)
     except Exception as e:

@@ -249,13 +249,12 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         if job.registry_model:
             from services.registry import RunRegistrar
 
-            registrar = RunRegistrar(client, uri, run_id, job.registry_model, job.lpg, artifacts,
-                                     artifacts / "config.yaml")
+            registrar = RunRegistrar(client, uri, run_id, job.registry_model, artifacts, artifacts / "config.yaml")
         if job.metatest_every:
             from services.periodic_metatest import PeriodicMetatest
 
             hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation, artifact_dir=artifacts,
-                                    on_new_best=_best_registrar(registrar))
+                                    on_new_best=_best_registrar(registrar, job.lpg))
             _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
         coord = Coordinator(job, checkpointer, tracker, meta, artifacts, engine=engine, metatest_hook=hook)
         try:
@@ -356,14 +355,14 @@ def _register_eta(registrar, ckpt_dir: Path) -> None:
     _say("groove train: registered η as " + ", ".join(f"models:/{registrar.name}@{a} (version {v})" for a, v in done))
 
 
-def _best_registrar(registrar):
+def _best_registrar(registrar, rule):
     """The validation hook's callback: a new best η is registered at once (alias best)."""
     if registrar is None:
         return None
 
     def on_new_best(step: int, eta) -> None:
         try:
-            registrar.register("best", step, eta)
+            registrar.register("best", step, rule, eta)
         except Exception as e:  # the end of the run tries again
             _show_warning(f"could not register the new best η (step {step}): {' '.join(str(e).split())[:200]}",
                           UserWarning, "", 0)

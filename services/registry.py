@@ -128,21 +128,21 @@ def _register(client, run_id: str, name: str, files, mlflow) -> dict[str, str]:
 
 
 class RunRegistrar:
-    """One run's registrations: ``register(alias, step, eta)`` exports the η of ``step``
-    once, logs it as a model version once, and points ``alias`` at that version. The
-    validation hook calls it for ``best`` whenever the best changes; the end of the run
+    """One run's registrations: ``register(alias, step, rule, eta)`` exports the η of
+    ``step`` once, logs it as a model version once, and points ``alias`` at that version.
+    The validation hook calls it for ``best`` whenever the best changes; the end of the run
     for ``best`` and ``last``."""
 
-    def __init__(self, client, uri: str, run_id: str, name: str, rule, directory: Path, config_file: Path):
-        self.client, self.uri, self.run_id, self.name, self.rule = client, uri, run_id, name, rule
+    def __init__(self, client, uri: str, run_id: str, name: str, directory: Path, config_file: Path):
+        self.client, self.uri, self.run_id, self.name = client, uri, run_id, name
         self.directory, self.config_file = Path(directory), Path(config_file)
         self.versions: dict[int, str] = {}  # meta-step -> model version
 
-    def register(self, alias: str, step: int, eta, info: dict | None = None) -> str:
+    def register(self, alias: str, step: int, rule, eta, info: dict | None = None) -> str:
         from groove_core.portable import export_eta
 
         if step not in self.versions:
-            path = export_eta(self.directory / f"eta_step{step:06d}.groove", self.rule, eta,
+            path = export_eta(self.directory / f"eta_step{step:06d}.groove", rule, eta,
                               {"run_id": self.run_id, "step": int(step), "tracking_uri": self.uri, **(info or {})})
             self.versions[step] = register(self.client, self.uri, self.run_id, self.name,
                                            {alias: (path, self.config_file)})[alias]

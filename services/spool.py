@@ -95,34 +95,16 @@ class Spool:
     def owes(self) -> bool:
         return any(p.exists() for p in (self.metrics, self.artifacts, self.status, self.registry))
 
-    def owe_registration(self, name: str) -> None:
-        _replace(self.registry, json.dumps({"name": name}))
-
-    def owed_registration(self) -> str | None:
-        try:
-            return json.loads(self.registry.read_text())["name"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
-
-    def registered(self) -> None:
-        self.registry.unlink(missing_ok=True)
-
     # -- metric rows ------------------------------------------------------------------
 
     def append_rows(self, rows) -> None:
         with open(self.metrics, "a") as f:
-            for k, v, ts, s in rows:
-                f.write(json.dumps({"key": k, "value": v, "timestamp": ts, "step": s}) + "\n")
+            f.write("".join(map(_row_line, rows)))
             f.flush()
             os.fsync(f.fileno())
 
     def replace_rows(self, rows) -> None:
-        rows = list(rows)
-        if not rows:
-            self.metrics.unlink(missing_ok=True)
-            return
-        _replace(self.metrics, "".join(json.dumps({"key": k, "value": v, "timestamp": ts, "step": s}) + "\n"
-                                       for k, v, ts, s in rows))
+        _replace_lines(self.metrics, map(_row_line, rows))
 
     def load_rows(self) -> list[Row]:
         rows = []
@@ -136,12 +118,8 @@ class Spool:
     # -- artifacts --------------------------------------------------------------------
 
     def replace_artifacts(self, artifacts) -> None:
-        artifacts = list(artifacts)
-        if not artifacts:
-            self.artifacts.unlink(missing_ok=True)
-            return
-        _replace(self.artifacts, "".join(json.dumps({"local": a.local, "artifact_path": a.artifact_path}) + "\n"
-                                         for a in artifacts))
+        _replace_lines(self.artifacts, (json.dumps({"local": a.local, "artifact_path": a.artifact_path}) + "\n"
+                                        for a in artifacts))
 
     def load_artifacts(self) -> list[Artifact]:
         """The owed uploads whose local copy is still there (a deleted one cannot be sent)."""
@@ -151,19 +129,25 @@ class Spool:
                 out.append(Artifact(d["local"], d.get("artifact_path")))
         return out
 
-    # -- the final status and the run record ------------------------------------------
+    # -- the final status, the registration and the run record -----------------------
 
     def owe_status(self, status: str) -> None:
         _replace(self.status, json.dumps({"status": status}))
 
     def owed_status(self) -> str | None:
-        try:
-            return json.loads(self.status.read_text())["status"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
+        return _field(self.status, "status")
 
     def status_sent(self) -> None:
         self.status.unlink(missing_ok=True)
+
+    def owe_registration(self, name: str) -> None:
+        _replace(self.registry, json.dumps({"name": name}))
+
+    def owed_registration(self) -> str | None:
+        return _field(self.registry, "name")
+
+    def registered(self) -> None:
+        self.registry.unlink(missing_ok=True)
 
     def write_record(self, run_id: str, tracking_uri: str) -> None:
         _replace(self.record, json.dumps({"run_id": run_id, "tracking_uri": tracking_uri}))
@@ -174,6 +158,28 @@ class Spool:
         except (OSError, ValueError):
             return None
         return d if isinstance(d, dict) and "run_id" in d else None
+
+
+def _row_line(row) -> str:
+    k, v, ts, s = row
+    return json.dumps({"key": k, "value": v, "timestamp": ts, "step": s}) + "\n"
+
+
+def _field(path: Path, key: str):
+    """``key`` of the one-object JSON file ``path``; None when it is absent or unreadable."""
+    try:
+        return json.loads(path.read_text())[key]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _replace_lines(path: Path, lines) -> None:
+    """``path`` holds exactly ``lines``; no lines: no file (nothing is owed)."""
+    text = "".join(lines)
+    if text:
+        _replace(path, text)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def _replace(path: Path, text: str) -> None:
