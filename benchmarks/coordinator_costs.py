@@ -72,7 +72,7 @@ def main(argv=None) -> None:
     from groove_core.lpg.network import init_lpg
     from groove_core.metatrain import trainer_for
     from groove_core.phases import Ended, pad_rows, sum_gradients, take
-    from services import config
+    from services.config import job as config
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--learners", type=int, default=8)

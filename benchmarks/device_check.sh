@@ -8,8 +8,8 @@
 # Python 3.12 with JAX 0.11.2 (CUDA 13), flax, optax, chex, orbax, scipy, matplotlib,
 # pyyaml and tqdm, but no Ray, MLflow, gymnax, gymnasium or rliable. So nothing is
 # installed: the script runs the checkout's `groove_core` (and the presets of
-# `services/config.py`, which need only pyyaml) from PYTHONPATH, on the image's JAX.
-# Nothing it runs imports the packages the image lacks (`tests/services/test_device_check.py`
+# `services/config/__init__.py`, which need only pyyaml) from PYTHONPATH, on the image's JAX.
+# Nothing it runs imports the packages the image lacks (`tests/benchmarks/test_device_check.py`
 # runs the dry run with them blocked).
 #
 # Figures (benchmarks/paper_step.py, meta_memory.py, env_throughput.py):

@@ -55,10 +55,10 @@ from env_throughput import emit  # noqa: E402
 
 def measure(n: int, args) -> None:
     from groove_core.metatrain import trainer_for
-    from services import config
-    from services import faults
-    from services.coordinator import _Window
-    from services.ray_engine import RayEngine
+    from services.config import job as config
+    from services.training import faults
+    from services.training.coordinator import _Window
+    from services.training.ray_engine import RayEngine
 
     job = config.resolve(
         args.preset,

@@ -25,7 +25,7 @@ import numpy as np
 
 from groove_core.evaluation import heldout
 from groove_core.metatrain import MetaTrainConfig, MetaTrainer
-from services import config as job_config
+from services.config import job as job_config
 
 
 def cpu_config(score: str, seed: int) -> MetaTrainConfig:

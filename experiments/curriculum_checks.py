@@ -48,7 +48,7 @@ TEMPERATURES = (0.1, 0.3, 1.0, 3.0)
 
 
 def job_for(arm: str, steps: int):
-    from services import config
+    from services.config import job as config
 
     return config.resolve("cpu", overrides=[*ARMS[arm], f"max_steps={steps}"])
 

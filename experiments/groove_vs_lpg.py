@@ -126,14 +126,15 @@ def requests(job, plan: dict) -> dict:
 
 def evaluate(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     from services import metatest
-    from services.baseline_cache import BaselineCache
+    from services.metatest.baseline_cache import BaselineCache
 
     d = run_dir(out, arm, seed)
     todo = [s for s in ("heldout", "handcrafted", "mazes", "minatar") if not (d / f"{s}.json").exists()]
     if not todo:
         return
     source = metatest.load_checkpoint(d / "ckpt", "best")
-    from services import checkpoints, config
+    from services.config import job as config
+    from services import checkpoints
 
     job = config.from_dict(checkpoints.Checkpointer(d / "ckpt").latest_meta()["config"])
     reqs = requests(job, plan)
@@ -203,7 +204,7 @@ def summarise(out: pathlib.Path, arms: dict[str, int]) -> dict:
 
 
 def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
-    from services import figures as fig_style
+    from services.metatest import figures as fig_style
 
     plt = fig_style.pyplot()
     label, color = fig_style.label, fig_style.color

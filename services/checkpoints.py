@@ -27,8 +27,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from services.errors import RuntimeFailure
 from services.retention import Validation
+from services.runtime.errors import RuntimeFailure
 
 # 2: the meta-step's phases (per-row keys by global row, the buffer's in-flight record,
 # Lifetimes.full); a version-1 checkpoint is refused with one line.

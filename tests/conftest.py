@@ -24,7 +24,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 def ray_cluster():
     """The one real local Ray cluster of the test session, started by the first test
     that needs it."""
-    from services.cli_common import loopback_ray
+    from services.runtime.cluster import loopback_ray
 
     loopback_ray()
     import ray

@@ -14,8 +14,8 @@ import time
 import urllib.request
 from pathlib import Path
 
-from services import paths
-from services.cli_ui import server_command, server_env
+from services.runtime import paths
+from services.cli.ui import server_command, server_env
 
 
 def free_port() -> int:

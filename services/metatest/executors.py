@@ -6,21 +6,21 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from groove_core.evaluation.suites import EnvOutcome
-from services.baseline_cache import BaselineCache
-from services.errors import RuntimeFailure
+from services.metatest.baseline_cache import BaselineCache
 from services.metatest.plan import (
     DEFAULT_GPU_FRACTION,
+    Plan,
     SuiteRequest,
     Task,
     merge_outcomes,
-    Plan,
-    ray_task_body,
     outcome_records,
     plan,
+    ray_task_body,
     run_task,
     summarize_baseline,
 )
 from services.metatest.results import suite_result
+from services.runtime.errors import RuntimeFailure
 
 # -- executors ---------------------------------------------------------------------------
 

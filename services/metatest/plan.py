@@ -4,14 +4,13 @@ the plan that adds the A2C normaliser tasks the on-disk cache lacks."""
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Any, Iterable
 
 import numpy as np
 
 from groove_core.evaluation import suites
 from groove_core.evaluation.suites import Baseline, Budget, EnvOutcome
-from services.baseline_cache import BaselineCache, as_array, baseline_key
+from services.metatest.baseline_cache import BaselineCache, as_array, baseline_key
 
 AGGREGATE_KEYS = ("iqm", "iqm_ci", "mean", "mean_ci", "median", "optimality_gap", "optimality_gap_ci")
 DEFAULT_GPU_FRACTION = 0.25
@@ -57,12 +56,9 @@ def run_task(task: Task, eta) -> EnvOutcome:
 
 
 def ray_task_body(task: Task, eta) -> EnvOutcome:
-    import jax
+    from services.runtime.jax_cache import setup_jax_cache
 
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compilation_cache_dir:
-        from services import paths
-
-        jax.config.update("jax_compilation_cache_dir", str(paths.groove_home() / "jax_cache"))
+    setup_jax_cache()  # a Ray worker process: the driver's cache, unless its env names one
     return run_task(task, eta)
 
 # -- planning ------------------------------------------------------------------------------

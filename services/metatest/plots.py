@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from services.baseline_cache import as_array
+from services.metatest.baseline_cache import as_array
 
 
 def write_plots(result: dict, directory: str | Path) -> list[Path]:
     """curves (mean learning curve per environment), scores (the distribution of
     per-environment scores, with the 75 % line) and, when there is one, profile; each as
     PNG (150 dpi) and SVG."""
-    from services import figures
+    from services.metatest import figures
 
     plt = figures.pyplot()
     directory = Path(directory)

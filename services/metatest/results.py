@@ -11,7 +11,7 @@ import numpy as np
 
 from groove_core.evaluation import stats, suites
 from groove_core.evaluation.suites import Baseline, EnvOutcome
-from services.baseline_cache import as_array
+from services.metatest.baseline_cache import as_array
 from services.metatest.plan import AGGREGATE_KEYS, PROFILE_TAUS, SuiteRequest
 
 # -- the result -------------------------------------------------------------------------------

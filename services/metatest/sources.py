@@ -40,7 +40,8 @@ def load_checkpoint(directory: str | Path, which: str | int = "latest") -> Sourc
     """η (and the rule it drives) from a training run's checkpoint: ``"latest"`` (the
     newest intact one), ``"best"`` (the best on the run's validation set; the latest
     when none was validated) or a meta-step."""
-    from services import checkpoints, config
+    from services import checkpoints
+    from services.config import job as config
 
     ckpt = checkpoints.Checkpointer(directory)
     meta = ckpt.latest_meta()

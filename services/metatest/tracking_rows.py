@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.baseline_cache import as_array
+from services.metatest.baseline_cache import as_array
 
 # -- MLflow -----------------------------------------------------------------------------------
 
@@ -44,7 +44,8 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
     of its own in ``experiment``."""
     from mlflow.entities import Param, RunTag
 
-    from services import paths, tracking
+    from services import tracking
+    from services.runtime import paths
 
     tags = dict(tags)
     exp_id = None

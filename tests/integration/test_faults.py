@@ -18,7 +18,8 @@ import pytest
 
 from groove_core.curriculum import antagonist_cache
 from groove_core.metatrain import trainer_for
-from services import config, paths
+from services.config import job as config
+from services.runtime import paths
 from services.checkpoints import Checkpointer
 
 from cli_checks import signal_console_train
@@ -31,7 +32,7 @@ def job():
 
 @pytest.fixture(scope="module")
 def engine(job, ray_cluster):
-    from services.ray_engine import RayEngine
+    from services.training.ray_engine import RayEngine
 
     eng = RayEngine(job)
     eng.start(trainer_for(job.global_core()).init())
@@ -55,7 +56,7 @@ def rows(tree, sl):
 def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, job):
     import ray
 
-    from services.actors import LearnerWorker
+    from services.training.actors import LearnerWorker
 
     before = engine.snapshot()
     t = engine.trainer
@@ -98,7 +99,7 @@ def live_ids(engine) -> set:
     """The level ids the learners' rows hold (the last step's restarts applied)."""
     import ray
 
-    from services import faults
+    from services.training import faults
 
     engine.flush_restarts()
     faults.wait(engine)
@@ -145,7 +146,7 @@ def test_scorers_run_below_the_critical_path(engine):
 
     import ray
 
-    from services.scorers import SCORER_NICENESS
+    from services.training.scorers import SCORER_NICENESS
 
     def niceness(actor):
         return os.getpriority(os.PRIO_PROCESS, ray.get(actor.pid.remote()))
@@ -157,7 +158,7 @@ def test_scorers_run_below_the_critical_path(engine):
 
 def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     sigkill(engine.scorers[0])
-    from services import faults
+    from services.training import faults
 
     next_id = engine.next_id
     for _ in range(40):  # until a fresh level (a scoring job) was handed out

@@ -26,8 +26,8 @@ SCRIPT = textwrap.dedent(
     import json, sys
     import ray
     from groove_core.metatrain import trainer_for
-    from services import config
-    from services.ray_engine import RayEngine
+    from services.config import job as config
+    from services.training.ray_engine import RayEngine
 
     ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, _temp_dir=sys.argv[1], log_to_driver=False)
     job = config.resolve("smoke", overrides=["lifetimes_per_learner=2", "num_lifetimes=4"], flags={"num_learners": 2})

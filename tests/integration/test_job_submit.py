@@ -107,7 +107,9 @@ def test_stopped_job_checkpoints_and_its_resubmission_succeeds(head, tmp_path):
     SUCCEEDED, into the same run, with its checkpoints in the job's GROOVE_HOME."""
     from mlflow import MlflowClient
 
-    from services import paths, tracking
+    from services import tracking
+
+    from services.runtime import paths
 
     home = tmp_path / "home"  # absolute: the job runs in a temporary copy of the repo
     runtime_env = {

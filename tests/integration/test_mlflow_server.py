@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import main
-from services.spool import METRICS_NAME, STATUS_NAME
+from services.tracking.spool import METRICS_NAME, STATUS_NAME
 
 from cli_checks import one_line_error
 from mlflow_server import MlflowServer

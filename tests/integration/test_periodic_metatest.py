@@ -10,7 +10,7 @@ import pytest
 from mlflow import MlflowClient
 
 from cli_checks import run_cli
-from services import paths
+from services.runtime import paths
 from services.checkpoints import Checkpointer
 
 
@@ -46,7 +46,7 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
         "validation/validation_iqm.png", "validation/validation_iqm.svg"} <= arts, arts
     local = tmp_path / "art"
     client.download_artifacts(run.info.run_id, "series", str(local))
-    from services.raw_series import read
+    from services.tracking.raw_series import read
 
     raw = read(local / "series" / "raw_metrics.jsonl.gz")
     assert [r["step"] for r in raw] == list(range(1, 9)) and "meta/loss" in raw[0]["metrics"]
@@ -64,7 +64,7 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     assert best_version.run_id == last_version.run_id == run.info.run_id
     from groove_core.portable import read_eta_file
 
-    from services import registry
+    from services.tracking import registry
 
     for alias, step in (("best", best), ("last", 8)):
         (tmp_path / alias).mkdir()

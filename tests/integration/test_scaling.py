@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from services import config
+from services.config import job as config
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -28,8 +28,8 @@ SHARDED = textwrap.dedent(
     """
     import json, jax, numpy as np
     from groove_core import lifetimes as lt
-    from services import config
-    from services.actors import LearnerWorker
+    from services.config import job as config
+    from services.training.actors import LearnerWorker
     from groove_core.metatrain import trainer_for
 
     assert len(jax.devices()) == 4, jax.devices()

@@ -19,7 +19,8 @@ import pytest
 from PIL import Image
 
 from groove_core.metatrain import trainer_for
-from services import config, paths
+from services.config import job as config
+from services.runtime import paths
 from services.checkpoints import Checkpointer
 from services.cli import main
 
@@ -218,7 +219,7 @@ def test_meta_gradient_of_n_learners_equals_one_learner_of_all(trainer):
     lifetimes and the same step key: the summed gradients add up to the whole, the
     counts to 4."""
     from groove_core.phases import sum_gradients
-    from services.actors import LearnerWorker
+    from services.training.actors import LearnerWorker
 
     state = trainer.init()
     cfg = trainer.cfg
@@ -316,7 +317,7 @@ def test_eta_is_a_registered_model_that_trains_agents(smoke, store, tmp_path, tr
                  "--seeds", "1", "--updates", "3", "--in-process", "--no-mlflow", "--json", str(tmp_path / "m.json")])
     assert code == 0 and (tmp_path / "m.json").exists()
 
-    from services.registry import fluent_uri
+    from services.tracking.registry import fluent_uri
 
     with fluent_uri(uri):  # not mlflow.set_tracking_uri: it would set $MLFLOW_TRACKING_URI for later tests
         pyfunc = mlflow.pyfunc.load_model(model)

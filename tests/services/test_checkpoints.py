@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from groove_core.metatrain import MetaTrainState, trainer_for
-from services import checkpoints, config
+from services.config import job as config
+from services import checkpoints
 from services.checkpoints import Checkpointer, CheckpointWarning
-from services.errors import RuntimeFailure
+from services.runtime.errors import RuntimeFailure
 
 from tree_checks import assert_trees_equal
 

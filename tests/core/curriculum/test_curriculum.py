@@ -12,7 +12,7 @@ import pytest
 
 from groove_core import lifetimes as lt
 from groove_core.metatrain import AntagonistConfig, trainer_for
-from services import config
+from services.config import job as config
 
 
 @pytest.fixture(scope="module")

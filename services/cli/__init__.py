@@ -1,0 +1,65 @@
+"""The `groove` command line. Subcommands live in modules of their own; each registers
+its parser with ``add_parser(subparsers)`` and runs through ``args.run(args)``.
+
+Every error a user can cause ends here as one line on stderr and a non-zero exit code
+(2 for usage and configuration, 1 for runtime failures), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from services.runtime.errors import RuntimeFailure, UsageError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, exit 2
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from services.cli import baseline as cli_baseline
+    from services.cli import compare as cli_compare
+    from services.cli import config as cli_config
+    from services.cli import levels as cli_levels
+    from services.cli import metatest as cli_metatest
+    from services.cli import sync as cli_sync
+    from services.cli import train as cli_train
+    from services.cli import ui as cli_ui
+
+    parser = _Parser(prog="groove", description="GROOVE: meta-learned RL update rules.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    cli_levels.add_parser(sub)
+    cli_baseline.add_parser(sub)
+    cli_train.add_parser(sub)
+    cli_metatest.add_parser(sub)
+    cli_metatest.add_export_parser(sub)
+    cli_compare.add_parser(sub)
+    cli_sync.add_parser(sub)
+    cli_config.add_parser(sub)
+    cli_ui.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.run(args) or 0)
+    except (UsageError, RuntimeFailure) as e:
+        print(f"groove: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("groove: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # The reader went away (`groove config show | head`): nothing left to say. Point
+        # stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""What several `groove` commands share: run directories, level names, η registration, and the
+console (warnings, progress bars, a clean stop on Ctrl-C).
+
+No command module imports another; what two of them need lives here (`tests/test_layout.py`).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from services.runtime import paths
+from services.runtime.errors import RuntimeFailure, UsageError
+
+SEED_LIMIT = 2**32  # PRNGKey seeds are 32-bit here (x64 off)
+
+
+def run_directory(ref: str, tracking_uri: str | None, flag: str) -> Path:
+    """A run's checkpoint directory from ``ref``: the directory itself, a run id under the
+    groove home, or a run id whose checkpoints live elsewhere (``--checkpoint-dir``), which
+    its MLflow tag says."""
+    from services import checkpoints
+
+    try:
+        return checkpoints.find_checkpoint_dir(ref, paths.checkpoint_root(), flag)
+    except RuntimeFailure:
+        if not looks_like_run_id(ref):
+            raise
+    from services import tracking
+
+    client = tracking.connect(tracking_uri or paths.default_tracking_uri())
+    try:
+        tag = client.get_run(ref).data.tags.get("groove.checkpoint_dir")
+    except Exception:
+        tag = None
+    if tag and Path(tag).is_dir():
+        return Path(tag)
+    raise RuntimeFailure(f"{flag} {ref}: no checkpoints found for this run")
+
+
+def looks_like_run_id(ref: str) -> bool:
+    return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
+
+
+def register_run(registrar, ckpt_dir: Path) -> list[tuple[str, str]]:
+    """Register a run's best and last η (`services.tracking.registry.RunRegistrar`); ``[(alias, version)]``.
+    What `groove train` does at the end of a run, and `groove sync` when the store was away then."""
+    from services import metatest
+
+    done = []
+    for alias in ("best", "last"):
+        src = metatest.load_checkpoint(ckpt_dir, "latest" if alias == "last" else alias)
+        done.append((alias, registrar.register(alias, src.step, src.rule, src.eta, {"method": src.method})))
+    return done
+
+
+def resolve_level(name: str, seed: int | None):
+    """``(level, seed)`` for a command-line level name; UsageError for anything else."""
+    from groove_core.envs.levels import HANDCRAFTED_SPECS, parse_level
+
+    if name.startswith("random:"):
+        text = name.split(":", 1)[1]
+        try:
+            own = int(text)
+        except ValueError:
+            raise UsageError(f"bad level {name!r}: expected random:SEED with an integer SEED") from None
+        if seed is not None and seed != own:
+            raise UsageError(f"level {name!r} carries its seed; --seed {seed} contradicts it")
+        seed = own
+    elif name != "random" and name not in HANDCRAFTED_SPECS:
+        choices = ", ".join([*HANDCRAFTED_SPECS, "random", "random:SEED"])
+        raise UsageError(f"unknown level {name!r}; choose from {choices}")
+    seed = 0 if seed is None else seed
+    if not 0 <= seed < SEED_LIMIT:
+        raise UsageError(f"seed {seed} out of range: expected 0 <= seed < {SEED_LIMIT}")
+    try:
+        return parse_level(name, seed), seed
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+# A progress bar on stderr that stays out of the way of stdout's JSON. It appears only once
+# work has run for a couple of seconds, so quick commands (and most tests) print nothing extra.
+def progress_bar(total: int, desc: str, unit: str = "update", delay: float = 2.0):
+    from tqdm import tqdm  # lazily: `groove --help` stays quick
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, delay=delay, dynamic_ncols=True, leave=False)
+
+
+def show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"groove: warning: {message}", file=sys.stderr, flush=True)
+
+
+def install_stop_signals(stop: threading.Event, message: str):
+    """First Ctrl-C (or SIGTERM, which `ray job stop` sends): set ``stop`` and print
+    ``message``, so the command finishes its unit of work cleanly. A second one: abort at
+    once. Returns the function that restores the previous handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in signals}
+
+    def handler(signum, frame):
+        if stop.is_set():
+            for s in signals:
+                signal.signal(s, signal.default_int_handler)
+            raise KeyboardInterrupt
+        stop.set()
+        print("\n" + message, file=sys.stderr, flush=True)
+
+    for s in signals:
+        signal.signal(s, handler)
+
+    def restore():
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+class MetaTrainProgress:
+    """meta-step, the rate and ETA (tqdm's own), mean lifetime return and mean regret."""
+
+    def __init__(self, total: int, initial: int):
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=total, initial=initial, desc="meta-train", unit="step", file=sys.stderr,
+            dynamic_ncols=True, mininterval=1.0, smoothing=0.1,
+        )
+        self.ret = self.regret = float("nan")
+
+    def update(self, report) -> None:
+        m = report.metrics
+        self.ret = m.get("lifetime/return", self.ret)
+        self.regret = m.get("lifetime/regret", self.regret)
+        # One rate: tqdm's own (smoothed steps/s or s/step); the postfix holds the science.
+        self.bar.set_postfix({"return": f"{self.ret:.3f}", "regret": f"{self.regret:.3f}"}, refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()

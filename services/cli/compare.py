@@ -1,0 +1,243 @@
+"""`groove compare`: methods side by side, from `groove metatest` results.
+
+    groove compare A B [...] [--labels L1,L2,...] [--suite S] [--tracking-uri URI]
+                   [--out FILE.png] [--json FILE]
+
+Each input is a metatest JSON file (one suite's result, or ``--suite all``'s object of
+them) or the MLflow run id of a metatest run (its ``metatest/metatest.json`` artifact).
+Inputs are grouped into methods by ``--labels`` (one per input) or else by each
+result's ``method``: the runs of one method (e.g. GROOVE meta-trained with several
+seeds) are stacked, so the stratified bootstrap resamples all of their agent seeds
+together within each task. Methods are compared on the tasks every input has and every
+method can normalise.
+
+Prints, per suite, IQM, mean, median and optimality gap with 95 % CIs per method and
+on how many tasks each method's mean score beats the others' (the paper's "39 of 57
+games"); writes a PNG per suite (aggregate intervals above, per-task bars below).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from groove_core.evaluation.stats import AGGREGATES
+from services.cli.common import looks_like_run_id
+from services.runtime.errors import RuntimeFailure, UsageError, check_writable, one_line
+
+TIE = 1e-9
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("compare", help="compare metatest results of several methods (table and PNG)",
+                       description="Compare `groove metatest` results of several methods on the tasks they share: "
+                       "IQM, mean, median and optimality gap with stratified-bootstrap CIs, and where one beats another.")
+    p.add_argument("inputs", nargs="+", metavar="RESULT", help="metatest JSON files or MLflow run ids")
+    p.add_argument("--labels", default=None, metavar="L1,L2,...",
+                   help="the method of each input, in order (default: each result's method)")
+    p.add_argument("--suite", default=None, choices=("gridworld", "minatar", "atari"),
+                   help="compare this suite only (default: every suite the inputs share)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow store of run-id inputs")
+    p.add_argument("--out", default="compare.png", metavar="FILE.png",
+                   help="the figure (several suites: FILE_<suite>.png); default compare.png")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the comparison as JSON")
+    p.set_defaults(run=run)
+
+
+# -- inputs -----------------------------------------------------------------------------------
+
+
+def _suites_of(payload, where: str) -> dict[str, dict]:
+    """suite -> result, from a single result or a ``--suite all`` object."""
+    if isinstance(payload, dict) and "suite" in payload and "envs" in payload:
+        return {payload["suite"]: payload}
+    if isinstance(payload, dict) and payload and all(isinstance(v, dict) and "envs" in v for v in payload.values()):
+        return {v["suite"]: v for v in payload.values()}
+    raise UsageError(f"{where}: not a groove metatest result")
+
+
+def load_input(ref: str, uri: str | None = None) -> dict[str, dict]:
+    path = Path(ref).expanduser()
+    if path.is_file():
+        try:
+            return _suites_of(json.loads(path.read_text()), ref)
+        except ValueError:
+            raise UsageError(f"{ref}: not valid JSON") from None
+    if not looks_like_run_id(ref):
+        raise UsageError(f"{ref}: no such file (and not an MLflow run id)")
+    import tempfile
+
+    from services import tracking
+    from services.runtime import paths
+
+    uri = uri or paths.default_tracking_uri()
+    client = tracking.connect(uri)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            local = client.download_artifacts(ref, "metatest/metatest.json", tmp)
+            payload = json.loads(Path(local).read_text())
+    except Exception as e:
+        raise UsageError(f"{ref}: no metatest result in MLflow run ({one_line(e, 160)})") from None
+    return _suites_of(payload, ref)
+
+
+def group(inputs: list[dict[str, dict]], labels: list[str] | None) -> dict[str, dict[str, list[dict]]]:
+    """suite -> method -> results (in input order)."""
+    out: dict[str, dict[str, list[dict]]] = {}
+    for i, per_suite in enumerate(inputs):
+        for suite, result in per_suite.items():
+            method = labels[i] if labels else str(result.get("method") or f"input{i}")
+            out.setdefault(suite, {}).setdefault(method, []).append(result)
+    return out
+
+
+# -- the comparison -------------------------------------------------------------------------
+
+
+def _scores(result: dict, tasks: list[str]) -> np.ndarray:
+    from services.metatest import score_matrix
+
+    return score_matrix(result, tasks)
+
+
+def compare_suite(methods: dict[str, list[dict]], reps: int = 2000) -> dict:
+    """Aggregates per method over the tasks all inputs share and all methods normalise;
+    per-task mean scores; pairwise task wins."""
+    from groove_core.evaluation import stats
+
+    results = [r for rs in methods.values() for r in rs]
+    common = [t for t in results[0]["envs"] if all(t in r["envs"] for r in results)]
+    if not common:
+        raise UsageError(f"suite {results[0]['suite']}: the inputs share no environment")
+    matrices = {m: np.concatenate([_scores(r, common) for r in rs], axis=0) for m, rs in methods.items()}
+    keep = np.ones(len(common), bool)
+    for mat in matrices.values():
+        keep &= ~np.any(np.isnan(mat), axis=0)
+    tasks = [t for t, k in zip(common, keep) if k]
+    if not tasks:
+        raise UsageError(f"suite {results[0]['suite']}: no shared environment can be normalised for every method")
+    out = {"suite": results[0]["suite"], "tasks": tasks, "dropped_tasks": [t for t, k in zip(common, keep) if not k],
+           "methods": {}, "wins": {}}
+    for m, mat in matrices.items():
+        mat = mat[:, keep]
+        agg = stats.aggregate(mat, reps=reps)
+        out["methods"][m] = {
+            "runs": len(methods[m]),
+            "seeds": int(mat.shape[0]),
+            **{k: agg[k] for k in AGGREGATES},
+            **{k + "_ci": agg[k + "_ci"] for k in AGGREGATES},
+            "per_task": mat.mean(axis=0).tolist(),
+            "per_task_se": (mat.std(axis=0, ddof=1) / np.sqrt(mat.shape[0])).tolist() if mat.shape[0] > 1
+            else [0.0] * mat.shape[1],
+        }
+    names = list(matrices)
+    for a in names:
+        for b in names:
+            if a == b:
+                continue
+            pa, pb = np.array(out["methods"][a]["per_task"]), np.array(out["methods"][b]["per_task"])
+            out["wins"][f"{a} vs {b}"] = {"wins": int(np.sum(pa > pb + TIE)), "ties": int(np.sum(np.abs(pa - pb) <= TIE)),
+                                          "of": len(tasks)}
+    settings = {(r.get("updates"), r.get("num_envs"), r.get("eval_episodes")) for r in results}
+    out["mixed_budgets"] = len(settings) > 1
+    return out
+
+
+def format_comparison(c: dict) -> str:
+    width = max(8, *(len(m) for m in c["methods"]))
+
+    def cell(m, k):
+        v, ci = c["methods"][m][k], c["methods"][m][k + "_ci"]
+        return f"{v:6.3f} [{ci[0]:6.3f}, {ci[1]:6.3f}]" if math.isfinite(v) else f"{'—':>24}"
+
+    head = f"{'method':<{width}} {'runs':>4} {'seeds':>5}  " + "  ".join(f"{k:<24}" for k in AGGREGATES)
+    lines = [f"{c['suite']}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs)", head, "-" * len(head)]
+    for m, v in c["methods"].items():
+        lines.append(f"{m:<{width}} {v['runs']:>4} {v['seeds']:>5}  " + "  ".join(f"{cell(m, k):<24}" for k in AGGREGATES))
+    for pair, w in c["wins"].items():
+        a, b = pair.split(" vs ")
+        lines.append(f"{a} beats {b} on {w['wins']} of {w['of']} tasks (ties {w['ties']})")
+    if c["dropped_tasks"]:
+        lines.append(f"left out (not normalisable for every method): {', '.join(c['dropped_tasks'])}")
+    return "\n".join(lines)
+
+
+def plot_comparison(c: dict, path: Path) -> Path:
+    """The aggregates with their CIs, and the per-task scores; PNG (150 dpi) and SVG."""
+    from services.metatest import figures
+
+    plt = figures.pyplot()
+    methods = list(c["methods"])
+    n_tasks = len(c["tasks"])
+    fig = plt.figure(figsize=(max(10, 0.25 * n_tasks * len(methods) + 2), 6.5))
+    grid = fig.add_gridspec(2, len(AGGREGATES), height_ratios=[1, 1.3])
+    for j, k in enumerate(AGGREGATES):
+        ax = fig.add_subplot(grid[0, j])
+        for i, m in enumerate(methods):
+            v, (lo, hi) = c["methods"][m][k], c["methods"][m][k + "_ci"]
+            ax.barh(i, hi - lo, left=lo, height=0.6, color=figures.color(m, i), alpha=0.6)
+            ax.plot([v, v], [i - 0.3, i + 0.3], color="k", lw=1.5)
+        ax.set_yticks(range(len(methods)), [figures.label(m) for m in methods] if j == 0 else [""] * len(methods))
+        ax.set_title(k.replace("_", " ") + " (95% CI)", fontsize=10)
+        ax.tick_params(labelsize=8)
+    ax = fig.add_subplot(grid[1, :])
+    width = 0.8 / len(methods)
+    x = np.arange(n_tasks)
+    for i, m in enumerate(methods):
+        v = c["methods"][m]
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width, v["per_task"], width, yerr=v["per_task_se"],
+               label=figures.label(m), color=figures.color(m, i), alpha=0.85, error_kw={"lw": 0.6})
+    figures.a2c_line(ax)
+    ax.set_xticks(x, c["tasks"], rotation=90, fontsize=7 if n_tasks > 20 else 9)
+    ax.set_ylabel("A2C-normalised score")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{c['suite']}: {' vs '.join(figures.label(m) for m in methods)} over {n_tasks} tasks", fontsize=11)
+    return figures.save(fig, path)[0]
+
+
+# -- the command --------------------------------------------------------------------------------
+
+
+def run(args) -> int:
+    # A missing file first: it is the mistake to mend, whatever else is wrong.
+    for ref in args.inputs:
+        if not Path(ref).expanduser().exists() and not looks_like_run_id(ref):
+            raise UsageError(f"{ref}: no such file (and not an MLflow run id)")
+    if len(args.inputs) < 2:
+        raise UsageError("compare needs at least two results")
+    labels = None
+    if args.labels is not None:
+        labels = [x.strip() for x in args.labels.split(",")]
+        if len(labels) != len(args.inputs) or not all(labels):
+            raise UsageError(f"--labels: {len(labels)} labels for {len(args.inputs)} inputs; give one per input")
+    out_png = check_writable("--out", args.out)
+    out_json = check_writable("--json", args.json) if args.json else None
+    grouped = group([load_input(ref, args.tracking_uri) for ref in args.inputs], labels)
+    if args.suite is not None:
+        grouped = {k: v for k, v in grouped.items() if k == args.suite}
+    grouped = {s: m for s, m in grouped.items() if len(m) >= 2}
+    if not grouped:
+        raise UsageError("no suite has results of two or more methods to compare (see --labels)")
+    comparisons = {}
+    for suite, methods in grouped.items():
+        c = compare_suite(methods)
+        comparisons[suite] = c
+        png = out_png if len(grouped) == 1 else out_png.with_name(f"{out_png.stem}_{suite}{out_png.suffix or '.png'}")
+        try:
+            plot_comparison(c, png)
+        except OSError as e:
+            raise RuntimeFailure(f"could not write {png}: {e.strerror or e}") from None
+        if c["mixed_budgets"]:
+            print(f"groove: warning: {suite} results were run with different budgets; scores may not be comparable",
+                  file=sys.stderr)
+        print(format_comparison(c))
+        print(f"figure: {png}\n")
+    if out_json is not None:
+        from services.metatest import json_safe, write_json
+
+        write_json(out_json, json_safe(comparisons))
+    return 0

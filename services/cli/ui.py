@@ -1,0 +1,119 @@
+"""`groove ui`: the MLflow UI for the groove tracking store, on this machine only.
+
+    groove ui [--tracking-uri URI] [--port PORT]
+
+Serves the default store (``<groove home>/mlflow.db``, or ``$MLFLOW_TRACKING_URI``) or
+``--tracking-uri`` at http://127.0.0.1:PORT until Ctrl-C. Loopback only: the store
+holds everything about the runs, so reach it from elsewhere through an SSH tunnel
+(``ssh -L 5000:127.0.0.1:5000 host``), never by binding a public address.
+
+It is ``mlflow server`` made small: one worker and no job-execution processes
+(``--workers 1``, ``MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false``: 2 processes and about
+5 s to start instead of 16 and 20 s), telemetry off. Artifacts are not proxied: runs
+keep file locations next to the database (see `groove train`), which the server reads
+directly; experiments created in the UI get ``<db dir>/mlartifacts`` too, never the
+current directory.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+from services.runtime import paths
+from services.runtime.errors import RuntimeFailure, UsageError
+
+HOST = "127.0.0.1"
+DEFAULT_PORT = 5000
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "ui",
+        help="serve the MLflow UI for the groove tracking store on 127.0.0.1",
+        description="Start the MLflow UI for the default groove store (or --tracking-uri) on 127.0.0.1.",
+    )
+    p.add_argument("--tracking-uri", default=None, help="MLflow store to show (default: sqlite store under the groove home)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port on 127.0.0.1 (default {DEFAULT_PORT})")
+    p.set_defaults(run=run)
+
+
+def server_command(uri: str, port: int) -> list[str]:
+    """The ``mlflow server`` command line for ``uri`` on loopback ``port``."""
+    cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", uri,
+           "--host", HOST, "--port", str(port), "--workers", "1", "--no-serve-artifacts"]
+    db = paths.sqlite_path(uri)
+    if db is not None:
+        cmd += ["--default-artifact-root", (db.parent / "mlartifacts").as_uri()]
+    return cmd
+
+
+def server_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] = "false"
+    env["MLFLOW_DISABLE_TELEMETRY"] = "true"
+    env["DO_NOT_TRACK"] = "true"
+    return env
+
+
+def _check(uri: str, port: int) -> None:
+    if not 1 <= port <= 65535:
+        raise UsageError(f"--port {port}: expected 1..65535")
+    if uri.split("://", 1)[0] in ("http", "https"):
+        raise UsageError(f"--tracking-uri {uri} is a tracking server already: open it in a browser")
+    db = paths.sqlite_path(uri)
+    if db is not None and not db.parent.is_dir():
+        raise RuntimeFailure(f"MLflow tracking URI {uri}: directory {db.parent} does not exist (no run has been tracked there)")
+    with socket.socket() as s:
+        try:
+            s.bind((HOST, port))
+        except OSError as e:
+            raise RuntimeFailure(f"port {port} on {HOST} is in use ({e.strerror or e}); pick another with --port") from None
+
+
+def run(args) -> int:
+    uri = args.tracking_uri or paths.default_tracking_uri()
+    _check(uri, args.port)
+    # Its own session, so stopping it stops every process it started, and nothing else.
+    proc = subprocess.Popen(server_command(uri, args.port), env=server_env(), start_new_session=True)
+    # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
+    # "mlflow.workflowType"); this query opens the model-training view, runs first.
+    print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?workflowType=machine_learning "
+          "(Ctrl-C to stop)", flush=True)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        code = proc.wait()
+    except KeyboardInterrupt:
+        _stop(proc)
+        print("groove ui: stopped", file=sys.stderr, flush=True)
+        return 0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if code != 0:
+        raise RuntimeFailure(f"the MLflow server exited with code {code}")
+    return 0
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _stop(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM to the server's process group, SIGKILL what is left after ``grace_s``."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+

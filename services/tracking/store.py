@@ -1,0 +1,164 @@
+"""The MLflow store a run is tracked in: connecting (with errors in one line), the
+experiment, the run's creation and reopening, and the source tags the UI shows.
+
+`services.tracking` re-exports these; the `Tracker` there streams a run's rows.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import urllib.parse
+from pathlib import Path
+
+from services.runtime.errors import RuntimeFailure, one_line
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+# Fail fast against a dead server: the loop's thread retries on its own schedule.
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+# A tracking server makes set_terminated print "View run … at: URL" lines; groove says where the run is itself.
+os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+# ... and draws progress bars for every artifact download; groove's own lines say what happens.
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+MAX_PARAMS = 100  # MLflow's log_batch limit on params per call
+
+
+def git_commit(start: Path | None = None) -> str | None:
+    """The commit of the checkout holding this code (or ``start``), if there is one."""
+    here = start or Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else None
+
+
+def connect(uri: str):
+    """An `MlflowClient` for ``uri`` that has answered once; RuntimeFailure otherwise, in one
+    whole line that names the URI and the cause."""
+    import logging
+
+    from mlflow import MlflowClient
+
+    # The sqlite store logs its table creation at INFO; keep the CLI's stderr for us.
+    logging.getLogger("mlflow").setLevel(logging.WARNING)
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    from services.runtime import paths
+
+    db = paths.sqlite_path(uri)
+    if db is not None and not db.parent.is_dir():
+        raise RuntimeFailure(f"MLflow tracking URI {uri}: directory {db.parent} does not exist")
+    _check_listening(uri)
+    # A sqlite store created here gets its `Default` experiment at creation, with the
+    # artifact root the store is opened with: the working directory's ./mlruns unless
+    # told otherwise. Point it beside the database (an existing store keeps its own).
+    fresh = db is not None and not db.exists()
+    saved = os.environ.get(_ARTIFACT_ROOT_ENV)
+    if fresh:
+        os.environ[_ARTIFACT_ROOT_ENV] = (db.parent / "mlartifacts").as_uri()
+    try:
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)
+    except Exception as e:  # mlflow raises many kinds: connection, store, URI errors
+        raise RuntimeFailure(f"MLflow tracking URI {uri} unreachable: {one_line(e)}") from None
+    finally:
+        if fresh:
+            if saved is None:
+                os.environ.pop(_ARTIFACT_ROOT_ENV, None)
+            else:
+                os.environ[_ARTIFACT_ROOT_ENV] = saved
+    return client
+
+
+# What MLflow 3.18 opens a sqlite store with when no artifact root is given
+# (`mlflow.tracking._tracking_service.utils._get_sqlalchemy_store`).
+_ARTIFACT_ROOT_ENV = "_MLFLOW_SERVER_ARTIFACT_ROOT"
+
+
+def _check_listening(uri: str, timeout: float = 5.0) -> None:
+    """For a server URI, a TCP connect first: its error says what is wrong in a few words,
+    where MLflow's own is a wrapped, several-hundred-character retry report."""
+    parsed = urllib.parse.urlsplit(uri)
+    if parsed.scheme not in ("http", "https") or not parsed.hostname:
+        return
+    try:
+        port = parsed.port or (443 if parsed.scheme == "https" else 80)
+    except ValueError:
+        raise RuntimeFailure(f"MLflow tracking URI {uri}: bad port") from None
+    try:
+        with socket.create_connection((parsed.hostname, port), timeout=timeout):
+            pass
+    except OSError as e:
+        cause = e.strerror or type(e).__name__
+        raise RuntimeFailure(f"MLflow tracking URI {uri} unreachable: {cause.lower()} ({parsed.hostname}:{port})") from None
+
+
+# MLflow 3's UI opens an experiment in its GenAI view (traces, judges, prompts) unless the
+# experiment says it holds model development; groove's experiments are training runs.
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+
+
+def experiment_id(client, name: str, artifact_location: str | None = None) -> str:
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        if exp.lifecycle_stage == "deleted":
+            raise RuntimeFailure(f"MLflow experiment {name!r} is deleted; restore it or pick another --experiment")
+        if "mlflow.experimentKind" not in exp.tags:
+            for k, v in EXPERIMENT_KIND.items():
+                client.set_experiment_tag(exp.experiment_id, k, v)
+        return exp.experiment_id
+    return client.create_experiment(name, artifact_location=artifact_location, tags=EXPERIMENT_KIND)
+
+
+def source_tags(commit: str | None) -> dict[str, str]:
+    """What the UI's "Source" shows: the entry point, the kind of run, and the commit."""
+    import getpass
+
+    tags = {"mlflow.source.name": "groove train", "mlflow.source.type": "JOB" if os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") else "LOCAL"}  # set in a `ray job submit` driver
+    try:
+        tags["mlflow.user"] = getpass.getuser()
+    except Exception:  # no user name in a bare container
+        pass
+    if commit:
+        tags["mlflow.source.git.commit"] = commit
+    return tags
+
+
+def start_run(
+    client,
+    experiment: str,
+    run_name: str,
+    tags: dict[str, str],
+    params: dict[str, str],
+    artifact_location: str | None = None,
+) -> str:
+    """Create the job's run with its tags and params (all at once, before training)."""
+    from mlflow.entities import Param, RunTag
+
+    exp_id = experiment_id(client, experiment, artifact_location)
+    run = client.create_run(exp_id, tags=tags, run_name=run_name)
+    items = [Param(k, v) for k, v in params.items()]
+    for i in range(0, len(items), MAX_PARAMS):
+        client.log_batch(run.info.run_id, params=items[i : i + MAX_PARAMS])
+    client.log_batch(run.info.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+    return run.info.run_id
+
+
+def reopen_run(client, run_id: str) -> dict[str, set[int]]:
+    """Mark an existing run RUNNING again (``--resume``) and return the steps of each metric
+    it already holds (a `Tracker`'s ``logged``); RuntimeFailure if it is not there."""
+    try:
+        run = client.get_run(run_id)
+    except Exception as e:
+        raise RuntimeFailure(f"MLflow run {run_id} not found in the tracking store: {one_line(e)}") from None
+    client.update_run(run_id, status="RUNNING")
+    return logged_steps(client, run_id, run.data.metrics)
+
+
+def logged_steps(client, run_id: str, keys) -> dict[str, set[int]]:
+    return {k: {m.step for m in client.get_metric_history(run_id, k)} for k in keys}

@@ -1,0 +1,76 @@
+"""The command line as a user meets it: help that imports nothing heavy, `groove config
+show`, "did you mean" for a mistyped key, and usage lines that say what is required."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from services.config import job as config
+
+from cli_checks import one_line_error, run_cli
+
+
+def test_help_imports_neither_jax_nor_ray_nor_mlflow():
+    """What keeps `groove --help` under a second (benchmarks/cli_latency.py measures it)."""
+    code = ("import sys, contextlib, io\n"
+            "from services import cli\n"
+            "p = cli.build_parser()\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    for argv in ([], ['train'], ['metatest'], ['config', 'show'], ['sync'], ['ui']):\n"
+            "        try:\n"
+            "            p.parse_args([*argv, '--help'])\n"
+            "        except SystemExit:\n"
+            "            pass\n"
+            "print(sorted(m for m in ('jax', 'ray', 'mlflow', 'flax', 'optax') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_every_subcommand_has_a_description(capsys):
+    from services.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0]
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    assert set(helps) == set(sub.choices) and all(helps.values()), helps
+    for name, parser in sub.choices.items():
+        assert parser.description, name
+
+
+def test_metatest_usage_shows_the_eta_source_as_required():
+    from services.cli import build_parser
+
+    metatest = build_parser()._subparsers._group_actions[0].choices["metatest"]
+    assert "(--checkpoint DIR | --run-id ID | --eta FILE | --model URI | --untrained)" in " ".join(metatest.format_usage().split())
+    assert "{'gridworld'" not in metatest.format_help()  # defaults read as values, not a dict
+
+
+def test_config_show_lists_every_key_with_type_default_and_value(capsys):
+    code, out, _ = run_cli(capsys, "config", "show", "--preset", "smoke", "-o", "seed=7")
+    assert code == 0
+    lines = out.splitlines()
+    rows = {line[2:].split()[0]: line for line in lines[1:]}
+    flat = config.typed_config.flatten(config.to_dict(config.resolve("smoke")))
+    assert set(rows) == set(flat)  # every key, nothing else
+    assert rows["seed"].startswith("*") and rows["seed"].split()[-1] == "7"
+    assert rows["num_lifetimes"].split()[1:] == ["num_lifetimes", "int", "512", "4"]
+    assert rows["tracking_wait_s"].startswith(" ")  # unchanged from the default: no mark
+    assert rows["levels.max_steps_range"].split("  ")[-1].strip() == "[10, 50]"
+
+    code, out, _ = run_cli(capsys, "config", "show", "--json")
+    parsed = [json.loads(line) for line in out.splitlines()]
+    assert {"key": "meta.num_envs", "type": "int", "default": 64, "value": config.resolve().meta.num_envs} in parsed
+
+
+def test_a_mistyped_key_gets_did_you_mean(capsys):
+    code, _, err = run_cli(capsys, "config", "show", "-o", "curriculum.scor=uniform")
+    assert code == 2
+    assert "unknown config key 'curriculum.scor'; did you mean 'curriculum.score'?" in one_line_error(err)
+    code, _, err = run_cli(capsys, "config", "show", "-o", "zzzz=1")
+    assert code == 2 and one_line_error(err).endswith("unknown config key 'zzzz'")
+
+
+def test_compare_names_a_missing_file_first(capsys, tmp_path):
+    code, _, err = run_cli(capsys, "compare", str(tmp_path / "nope.json"))
+    assert code == 2 and "nope.json: no such file" in one_line_error(err)

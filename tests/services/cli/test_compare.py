@@ -1,0 +1,123 @@
+"""`groove compare` on synthetic metatest JSON files: grouping of runs into methods,
+aggregates against hand-computed values, task wins, the figure, one-line errors."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from services.cli import compare as cli_compare
+from services.cli import main
+
+
+def result(method, scores: dict[str, list[float | None]], suite="minatar", updates=100):
+    return {
+        "suite": suite,
+        "checkpoint": None,
+        "method": method,
+        "envs": {k: {"returns": [0.0] * len(v), "normalized": v, "curve": []} for k, v in scores.items()},
+        "aggregate": {},
+        "updates": updates,
+        "num_envs": 64,
+        "eval_episodes": 64,
+    }
+
+
+def write(tmp_path, name, payload):
+    path = tmp_path / name
+    path.write_text(json.dumps(payload))
+    return str(path)
+
+
+def cli(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["compare", *argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture
+def files(tmp_path):
+    # GROOVE over two meta-training seeds (2 agent seeds each) and LPG over one (4 seeds).
+    # Per task means: groove a 1.0, b 0.5, c 2.0; lpg a 0.5, b 0.5, c 1.0.
+    g1 = result("groove", {"a": [1.0, 1.0], "b": [0.4, 0.6], "c": [2.0, 2.0], "z": [1.0, 1.0]})
+    g2 = result("groove", {"a": [0.9, 1.1], "b": [0.5, 0.5], "c": [2.0, 2.0]})
+    lpg = result("lpg", {"a": [0.5, 0.5, 0.5, 0.5], "b": [0.5, 0.5, 0.5, 0.5], "c": [1.0, 1.0, 1.0, 1.0]})
+    return [write(tmp_path, "g1.json", g1), write(tmp_path, "g2.json", g2), write(tmp_path, "lpg.json", lpg)]
+
+
+def test_compare_groups_runs_and_matches_hand_computation(files, tmp_path):
+    png, out_json = tmp_path / "cmp.png", tmp_path / "cmp.json"
+    code, out, err = cli(*files, "--out", str(png), "--json", str(out_json))
+    assert code == 0, err
+    c = json.loads(out_json.read_text())["minatar"]
+    assert c["tasks"] == ["a", "b", "c"]  # "z" is not in every input
+    g, lp = c["methods"]["groove"], c["methods"]["lpg"]
+    assert (g["runs"], g["seeds"], lp["runs"], lp["seeds"]) == (2, 4, 1, 4)
+    np.testing.assert_allclose(g["per_task"], [1.0, 0.5, 2.0])
+    assert g["mean"] == pytest.approx(3.5 / 3)
+    assert lp["mean"] == pytest.approx(2.0 / 3) and lp["median"] == pytest.approx(0.5)
+    assert lp["optimality_gap"] == pytest.approx((0.5 + 0.5 + 0.0) / 3)
+    assert lp["mean_ci"] == pytest.approx([2.0 / 3, 2.0 / 3])  # no spread within tasks: a point interval
+    assert c["wins"]["groove vs lpg"] == {"wins": 2, "ties": 1, "of": 3}
+    assert c["wins"]["lpg vs groove"] == {"wins": 0, "ties": 1, "of": 3}
+    assert "groove beats lpg on 2 of 3 tasks (ties 1)" in out
+    assert "iqm" in out and "optimality_gap" in out
+    assert Image.open(png).size[0] > 300
+
+
+def test_labels_override_methods_and_suite_all_files(tmp_path):
+    both = {"minatar": result("x", {"a": [1.0, 2.0]}), "gridworld": result("x", {"l": [0.5, 0.7]}, suite="gridworld")}
+    other = {"minatar": result("x", {"a": [0.0, 1.0]}), "gridworld": result("x", {"l": [0.1, 0.2]}, suite="gridworld")}
+    f1, f2 = write(tmp_path, "one.json", both), write(tmp_path, "two.json", other)
+    png = tmp_path / "c.png"
+    code, out, err = cli(f1, f2, "--labels", "new,old", "--out", str(png))
+    assert code == 0, err
+    assert (tmp_path / "c_minatar.png").exists() and (tmp_path / "c_gridworld.png").exists()
+    assert "new beats old on 1 of 1 tasks" in out
+    code, out, err = cli(f1, f2, "--labels", "new,old", "--suite", "gridworld", "--out", str(png))
+    assert code == 0 and png.exists() and "minatar" not in out
+
+
+def test_unnormalisable_tasks_are_left_out_for_everyone(tmp_path):
+    a = write(tmp_path, "a.json", result("a", {"t1": [1.0], "t2": [None]}))
+    b = write(tmp_path, "b.json", result("b", {"t1": [0.5], "t2": [0.9]}))
+    c = cli_compare.compare_suite(cli_compare.group([cli_compare.load_input(a), cli_compare.load_input(b)], None)["minatar"],
+                                  reps=100)
+    assert c["tasks"] == ["t1"] and c["dropped_tasks"] == ["t2"]
+
+
+def test_mixed_budgets_warn(tmp_path):
+    a = write(tmp_path, "a.json", result("a", {"t": [1.0, 1.0]}, updates=10))
+    b = write(tmp_path, "b.json", result("b", {"t": [0.5, 0.5]}, updates=20))
+    code, _, err = cli(a, b, "--out", str(tmp_path / "x.png"))
+    assert code == 0 and "different budgets" in err
+
+
+@pytest.mark.parametrize("make_argv, message", [
+    (lambda f, t: [f[0]], "at least two"),
+    (lambda f, t: [f[0], f[1], "--labels", "a"], "one per input"),
+    (lambda f, t: [f[0], str(t / "missing.json")], "no such file"),
+    (lambda f, t: [f[0], f[1]], "two or more methods"),  # both are groove
+    (lambda f, t: [f[0], f[2], "--out", str(t / "no" / "x.png")], "does not exist"),
+])
+def test_errors_are_one_line_exit_2(files, tmp_path, make_argv, message):
+    code, out, err = cli(*make_argv(files, tmp_path))
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("groove: error: ") and message in lines[0]
+
+
+def test_not_a_result_and_no_shared_task(tmp_path):
+    junk = write(tmp_path, "junk.json", {"hello": 1})
+    a = write(tmp_path, "a.json", result("a", {"t1": [1.0]}))
+    b = write(tmp_path, "b.json", result("b", {"t2": [1.0]}))
+    code, _, err = cli(junk, a)
+    assert code == 2 and "not a groove metatest result" in err
+    code, _, err = cli(a, b, "--out", str(tmp_path / "x.png"))
+    assert code == 2 and "share no environment" in err

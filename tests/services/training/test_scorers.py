@@ -1,0 +1,120 @@
+"""The scorer pool's cache bookkeeping (`ScoreBook`), in process: whatever order the
+antagonist scores come back in, and whenever they are looked up, the cache equals the
+core's synchronous `Curriculum.score_handed_out` sequence, leaf for leaf — replayed
+levels' extra seeds included."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from groove_core import lifetimes as lt
+from groove_core.metatrain import trainer_for
+from services.config import job as config
+from services.training.scorers import LocalPool, ScoreBook, Scorer
+
+from tree_checks import assert_trees_equal
+
+N = 4  # levels handed out per refresh
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return trainer_for(config.resolve("smoke").global_core())
+
+
+class HeldPool:
+    """Scores in this process but reports nothing ready until `release`d."""
+
+    def __init__(self, cfg):
+        self.scorer = Scorer(cfg)
+        self.submitted = 0
+        self.released: set[int] = set()
+        self.forced: list[int] = []
+
+    def submit(self, job):
+        self.submitted += 1
+        return self.submitted - 1
+
+    def ready(self, handle) -> bool:
+        return handle in self.released
+
+    def result(self, handle, job):
+        if handle not in self.released:
+            self.forced.append(handle)
+        return self.scorer.score(*job)
+
+
+def refreshes(trainer, count=8, seed=0):
+    """Hand-outs like the loop's: N levels a time, most fresh with new ids, some replays
+    of earlier ones (which add a seed); the ids of the last 5 hand-outs are kept (older
+    ones pruned). Each: (key, keep_ids, restarts, replayed)."""
+    rng = np.random.default_rng(seed)
+    out, handed = [], []
+    for i in range(count):
+        keys = jax.random.split(jax.random.PRNGKey(100 + i), N + 1)
+        levels = jax.device_get(jax.vmap(trainer.generate)(keys[1:]))
+        ids = np.arange(i * N, (i + 1) * N, dtype=np.int32)
+        replayed = (rng.random(N) < 0.3) & (i > 0)
+        replayed[0] = False
+        for j in np.nonzero(replayed)[0]:  # a replay of a level handed out before
+            ids[j] = rng.choice(np.concatenate(handed[-4:]))
+        handed.append(ids)
+        keep = np.unique(np.concatenate(handed[-5:]))
+        restarts = lt.Restarts(rows=np.arange(N, dtype=np.int32), valid=np.ones(N, bool), levels=levels,
+                               level_ids=ids, key=np.asarray(keys[0]))
+        out.append((np.asarray(keys[0]), keep, restarts, replayed))
+    return out
+
+
+def core_caches(trainer, args):
+    cache, caches = trainer.init().cache, []
+    for key, keep, restarts, replayed in args:
+        cache = trainer.curriculum.score_handed_out(key, cache, keep, restarts, replayed)
+        caches.append(cache)
+    return caches
+
+
+def test_out_of_order_scores_give_the_core_cache(trainer):
+    args = refreshes(trainer)
+    want = core_caches(trainer, args)
+    pool = HeldPool(trainer.cfg)
+    book = ScoreBook(trainer.curriculum, pool, trainer.init().cache)
+    assert any(a[3].any() for a in args)  # some replays add a seed
+    for i, a in enumerate(args):
+        book.refresh(*a)
+        if i == 3:
+            # A lifetime on a level of refresh 2 ends: only refreshes 0..2 are waited for.
+            # (Ids that refresh 3 does not replay; a replayed id waits for its new seed too.)
+            ids = args[2][2].level_ids[~args[2][3]]
+            ids = ids[~np.isin(ids, args[3][2].level_ids)]
+            assert ids.size
+            got = book.lookup(ids)
+            ref = [np.asarray(x) for x in trainer_lookup(want[3], ids)]
+            assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+            assert (got[1] > 0).all()
+            assert pool.forced == [0, 1, 2] and book.waits == 1 and book.in_flight == 1
+        if i == 5:
+            pool.released |= {5, 4}  # come back out of order; nothing before them is missing
+    pool.released |= set(range(pool.submitted))
+    # Ids nobody looked up come in without a wait.
+    before = book.waits
+    assert_trees_equal(book.cache(), want[-1])
+    assert book.waits == before and book.in_flight == 0
+
+
+def trainer_lookup(cache, ids):
+    from groove_core.curriculum import antagonist_cache
+
+    return antagonist_cache.lookup(cache, ids)
+
+
+def test_local_pool_is_the_synchronous_core(trainer):
+    args = refreshes(trainer, count=3, seed=1)
+    book = ScoreBook(trainer.curriculum, LocalPool(trainer.cfg), trainer.init().cache)
+    for a, want in zip(args, core_caches(trainer, args)):
+        book.refresh(*a)
+        assert book.in_flight == 0
+        assert_trees_equal(book.cache(), want)
+    assert book.waits == 0
