@@ -42,8 +42,6 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
                      params: dict, tags: dict) -> str:
     """A child run of ``parent_run_id`` (in its experiment) when that run exists, else a run
     of its own in ``experiment``."""
-    from mlflow.entities import Param, RunTag
-
     from services import tracking
     from services.runtime import paths
 
@@ -60,12 +58,7 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
         db = paths.sqlite_path(uri)
         location = (db.parent / "mlartifacts" / experiment).as_uri() if db is not None else None
         exp_id = tracking.experiment_id(client, experiment, location)
-    run = client.create_run(exp_id, tags=tags, run_name=run_name)
-    items = [Param(k, str(v)) for k, v in params.items()]
-    for i in range(0, len(items), tracking.MAX_PARAMS):
-        client.log_batch(run.info.run_id, params=items[i : i + tracking.MAX_PARAMS])
-    client.log_batch(run.info.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
-    return run.info.run_id
+    return tracking.create_run(client, exp_id, run_name, tags, params)
 
 
 def log_results(client, run_id: str, results: dict[str, dict], files: list[Path]) -> None:

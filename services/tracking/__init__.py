@@ -30,7 +30,10 @@ from services.tracking.spool import METRICS_NAME, Artifact, Owed, Spool
 # The store's side (connect, experiments, runs), part of this package's API.
 from services.tracking.store import (  # noqa: F401
     EXPERIMENT_KIND,
+    MAX_BATCH,
+    MAX_PARAMS,
     connect,
+    create_run,
     experiment_id,
     git_commit,
     logged_steps,
@@ -42,7 +45,6 @@ from services.tracking.store import (  # noqa: F401
 
 SPOOL_NAME = METRICS_NAME
 WAIT_RETRY_S = 2.0  # how often a closing tracker knocks on a store that does not answer
-MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 
 
 class TrackingWarning(UserWarning):

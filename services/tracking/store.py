@@ -23,7 +23,8 @@ os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 # ... and draws progress bars for every artifact download; groove's own lines say what happens.
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
-MAX_PARAMS = 100  # MLflow's log_batch limit on params per call
+MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
+MAX_PARAMS = 100  # ... and on params per call
 
 
 def git_commit(start: Path | None = None) -> str | None:
@@ -138,11 +139,15 @@ def start_run(
     artifact_location: str | None = None,
 ) -> str:
     """Create the job's run with its tags and params (all at once, before training)."""
+    return create_run(client, experiment_id(client, experiment, artifact_location), run_name, tags, params)
+
+
+def create_run(client, exp_id: str, run_name: str, tags: dict[str, str], params: dict) -> str:
+    """A run in experiment ``exp_id`` with its tags and params, in MLflow's batch sizes."""
     from mlflow.entities import Param, RunTag
 
-    exp_id = experiment_id(client, experiment, artifact_location)
     run = client.create_run(exp_id, tags=tags, run_name=run_name)
-    items = [Param(k, v) for k, v in params.items()]
+    items = [Param(k, str(v)) for k, v in params.items()]
     for i in range(0, len(items), MAX_PARAMS):
         client.log_batch(run.info.run_id, params=items[i : i + MAX_PARAMS])
     client.log_batch(run.info.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
