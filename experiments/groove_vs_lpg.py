@@ -60,7 +60,9 @@ def train(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     d.mkdir(parents=True, exist_ok=True)
     ckpt = d / "ckpt"
     uri = f"sqlite:///{out.resolve() / 'mlflow.db'}"
-    overrides = [f"seed={seed}", f"curriculum.score={SCORES[arm]}", "experiment=groove-vs-lpg", *plan["validation"]]
+    # log_every=1: the collapse rule reads every step's meta-gradient norm (a window's mean would hide a spike).
+    overrides = [f"seed={seed}", f"curriculum.score={SCORES[arm]}", "experiment=groove-vs-lpg", "log_every=1",
+                 *plan["validation"]]
     if any(ckpt.glob("*/meta")):
         argv = ["train", "--resume", str(ckpt), "--tracking-uri", uri]
     else:

@@ -35,5 +35,8 @@ metatest_every: 200
 metatest_levels: 8
 metatest_seeds: 2
 metatest_updates: 150
-log_every: 1
+# MLflow gets one row per 10 meta-steps: each metric the mean over them, 0/1 series
+# (lifetime/ended, buffer/replay_fraction) the fraction; every raw step is in the run's
+# series/raw_metrics.jsonl.gz artifact.
+log_every: 10
 experiment: groove-cpu

@@ -32,7 +32,10 @@ antagonist:
   algo: a2c
 max_steps: 10000
 checkpoint_every: 100
-log_every: 1
+# MLflow gets one row per 10 meta-steps: each metric the mean over them, 0/1 series
+# (lifetime/ended, buffer/replay_fraction) the fraction; every raw step is in the run's
+# series/raw_metrics.jsonl.gz artifact.
+log_every: 10
 experiment: groove-paper
 # A Grid-World meta-test of the current η at step 0 and every 200 meta-steps (a multiple of
 # checkpoint_every) on 16 validation levels of the training distribution ×
