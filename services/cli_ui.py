@@ -12,7 +12,12 @@ It is ``mlflow server`` made small: one worker and no job-execution processes
 5 s to start instead of 16 and 20 s), telemetry off. Artifacts are not proxied: runs
 keep file locations next to the database (see `groove train`), which the server reads
 directly; experiments created in the UI get ``<db dir>/mlartifacts`` too, never the
-current directory.
+current directory. Only loopback ``Host`` headers are served (``--allowed-hosts``; any
+port, for a tunnel from another local port), so a web page that rebinds its own name to
+127.0.0.1 cannot read the store through the user's browser.
+
+The server runs tethered (`services.tether`): it stops when ``groove ui`` does, however
+``groove ui`` ends, SIGKILL included.
 """
 
 from __future__ import annotations
@@ -22,13 +27,14 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
-from services import paths
+from services import paths, tether
 from services.errors import RuntimeFailure, UsageError
 
 HOST = "127.0.0.1"
 DEFAULT_PORT = 5000
+# MLflow's own default would also admit private addresses (10.*, 192.168.*, ...).
+ALLOWED_HOSTS = "127.0.0.1,127.0.0.1:*,localhost,localhost:*"
 
 
 def add_parser(sub) -> None:
@@ -45,7 +51,8 @@ def add_parser(sub) -> None:
 def server_command(uri: str, port: int) -> list[str]:
     """The ``mlflow server`` command line for ``uri`` on loopback ``port``."""
     cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", uri,
-           "--host", HOST, "--port", str(port), "--workers", "1", "--no-serve-artifacts"]
+           "--host", HOST, "--port", str(port), "--workers", "1", "--no-serve-artifacts",
+           "--allowed-hosts", ALLOWED_HOSTS]
     db = paths.sqlite_path(uri)
     if db is not None:
         cmd += ["--default-artifact-root", (db.parent / "mlartifacts").as_uri()]
@@ -78,21 +85,29 @@ def _check(uri: str, port: int) -> None:
 def run(args) -> int:
     uri = args.tracking_uri or paths.default_tracking_uri()
     _check(uri, args.port)
-    # Its own session, so stopping it stops every process it started, and nothing else.
-    proc = subprocess.Popen(server_command(uri, args.port), env=server_env(), start_new_session=True)
-    # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
-    # "mlflow.workflowType"); this query opens the model-training view, runs first.
-    print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?workflowType=machine_learning "
-          "(Ctrl-C to stop)", flush=True)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # Ctrl-C and SIGTERM stop it, even where SIGINT came in ignored (a test runner started
+    # in the background by a shell hands SIG_IGN down to its children, and Python keeps it).
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    proc = None
     try:
+        # The tether holds the read end of stdin: when this process ends, by any means, the
+        # server's process group is stopped. Its own session: a terminal's Ctrl-C reaches
+        # this process only, which then stops the server in order.
+        proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port)], env=server_env(),
+                                stdin=subprocess.PIPE, start_new_session=True)
+        # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
+        # "mlflow.workflowType"); this query opens the model-training view, runs first.
+        print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?workflowType=machine_learning "
+              "(Ctrl-C to stop)", flush=True)
         code = proc.wait()
     except KeyboardInterrupt:
-        _stop(proc)
+        if proc is not None:
+            _stop(proc)
         print("groove ui: stopped", file=sys.stderr, flush=True)
         return 0
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if code != 0:
         raise RuntimeFailure(f"the MLflow server exited with code {code}")
     return 0
@@ -102,18 +117,12 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _stop(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
-    """SIGTERM to the server's process group, SIGKILL what is left after ``grace_s``."""
+def _stop(proc: subprocess.Popen) -> None:
+    """Close the tether's pipe and wait while it stops the server (SIGTERM, then SIGKILL
+    after its grace), so the port is free when this returns."""
+    proc.stdin.close()
     try:
-        os.killpg(proc.pid, signal.SIGTERM)
-    except ProcessLookupError:
-        return
-    deadline = time.monotonic() + grace_s
-    while time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.1)
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    proc.wait()
-
+        proc.wait(timeout=tether.GRACE_S + 20)
+    except subprocess.TimeoutExpired:  # not seen; never hang Ctrl-C on it
+        proc.kill()
+        proc.wait()

@@ -16,6 +16,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import psutil
+
 from services import paths
 from services.cli import main
 
@@ -57,10 +59,16 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
 
     port = free_port()
     exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
-    proc = subprocess.Popen(
-        [exe, "ui", "--tracking-uri", uri, "--port", str(port)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-    )
+    # Started with SIGINT ignored, as a shell hands it to a background job (`pytest &`):
+    # Ctrl-C must stop `groove ui` all the same (it once waited out the test's 60 s).
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc = subprocess.Popen(
+            [exe, "ui", "--tracking-uri", uri, "--port", str(port)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        )
+    finally:
+        signal.signal(signal.SIGINT, previous)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline, status = time.monotonic() + 180, None
@@ -85,6 +93,8 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
         assert "config.yaml" in {f["path"] for f in files}
         mv = json.loads(get(f"{api}/registered-models/alias?name=groove-eta&alias=best")[1])["model_version"]
         assert str(mv["version"]) == str(versions["best"]) and mv["run_id"] == run_id
+        server = psutil.Process(proc.pid).children(recursive=True)
+        assert any("mlflow" in p.cmdline() for p in server) and any("uvicorn" in p.cmdline() for p in server)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
@@ -92,6 +102,7 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert f"http://127.0.0.1:{port}/#/experiments?workflowType=machine_learning" in out and "Traceback" not in err
+    assert not psutil.wait_procs(server, timeout=30)[1]  # the tether and the server's processes are gone
     with socket.socket() as s:  # nothing listens there any more (TIME_WAIT aside)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
