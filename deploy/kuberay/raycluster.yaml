@@ -18,6 +18,9 @@ spec:
     mode: token
     secretName: groove-ray-auth
   headGroupSpec:
+    # The head's Service (dashboard and job API, GCS, client) stays inside the cluster;
+    # from outside, `kubectl port-forward`. Every port asks for the Ray token.
+    serviceType: ClusterIP
     rayStartParams:
       num-cpus: "16"
       num-gpus: "0"
@@ -45,6 +48,13 @@ spec:
                 value: "1"
               - name: JAX_PLATFORMS
                 value: cpu
+              # The job's driver runs here and signs in to MLflow (deploy/mlflow/'s
+              # basic-auth server) as its admin, from that server's Secret.
+              - name: MLFLOW_TRACKING_USERNAME
+                value: admin
+              - name: MLFLOW_TRACKING_PASSWORD
+                valueFrom:
+                  secretKeyRef: {name: mlflow-auth, key: admin-password}
             resources:
               requests: {cpu: "16", memory: 64Gi}
               limits: {cpu: "16", memory: 64Gi}

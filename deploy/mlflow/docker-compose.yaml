@@ -1,10 +1,13 @@
 # MLflow tracking server for groove: PostgreSQL for runs and metrics, MinIO (S3) for
 # artifacts, proxied by the server so clients need only the tracking URI.
 #
-#   cp deploy/mlflow/env.example deploy/mlflow/.env    # then set the two passwords
+# The server signs users in (MLflow's basic-auth app) and listens on one address of this
+# host, 127.0.0.1 unless MLFLOW_BIND_ADDRESS names an internal one.
+#
+#   cp deploy/mlflow/env.example deploy/mlflow/.env    # then set the passwords and the key
 #   docker compose -f deploy/mlflow/docker-compose.yaml up -d --build
-#   open http://localhost:5000                         # the UI
-#   groove train ... --tracking-uri http://THIS_HOST:5000
+#   open http://localhost:5000                         # the UI: sign in as admin
+#   groove train ... --tracking-uri http://THIS_HOST:5000   # with MLFLOW_TRACKING_USERNAME/PASSWORD
 name: groove-mlflow
 
 services:
@@ -91,6 +94,11 @@ services:
       # Unset: MLflow's default, localhost and private IPs (10.*, 172.16-31.*, 192.168.*).
       # Set it in .env to reach the server by a DNS name; it then replaces the default.
       MLFLOW_SERVER_ALLOWED_HOSTS: ${MLFLOW_ALLOWED_HOSTS:-}
+      # Sign-in (--app-name basic-auth): users in a sqlite file on the mlflow-auth volume;
+      # the admin's first password and the CSRF key from .env, never from a file here.
+      MLFLOW_AUTH_CONFIG_PATH: /etc/mlflow/basic_auth.ini
+      MLFLOW_AUTH_ADMIN_PASSWORD: ${MLFLOW_ADMIN_PASSWORD:?set MLFLOW_ADMIN_PASSWORD in deploy/mlflow/.env}
+      MLFLOW_FLASK_SERVER_SECRET_KEY: ${MLFLOW_FLASK_SECRET_KEY:?set MLFLOW_FLASK_SECRET_KEY in deploy/mlflow/.env}
       MLFLOW_S3_ENDPOINT_URL: http://minio:9000
       AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-mlflow}
       AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in deploy/mlflow/.env}
@@ -110,10 +118,17 @@ services:
       - "5000"
       - --workers
       - "4"
+      - --app-name
+      - basic-auth
+    volumes:
+      - ./basic_auth.ini:/etc/mlflow/basic_auth.ini:ro
+      - mlflow-auth:/home/mlflow/auth
     ports:
-      - "5000:5000"
+      # One address of this host, never all of them: 127.0.0.1 by default, or the internal
+      # address a Ray cluster reaches it on (MLFLOW_BIND_ADDRESS in .env).
+      - "${MLFLOW_BIND_ADDRESS:-127.0.0.1}:5000:5000"
     healthcheck:
-      # /health is exempt from MLflow's Host-header check; the image has no curl.
+      # /health is exempt from MLflow's Host-header check and from sign-in; the image has no curl.
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:5000/health', timeout=3)"]
       interval: 10s
       timeout: 5s
@@ -124,3 +139,4 @@ services:
 volumes:
   postgres-data:
   minio-data:
+  mlflow-auth:

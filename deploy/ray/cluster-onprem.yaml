@@ -46,8 +46,11 @@ docker:
 # The cluster's token, generated once with `ray get-auth-token --generate` on the
 # machine running `ray up`, copied to ~/.ray/auth_token (Ray's default token path) in
 # every node's container. The head's autoscaler copies it on to workers it (re)starts.
+# The MLflow sign-in of the job's driver (deploy/mlflow/'s server runs MLflow's basic-auth
+# app), in the file MLflow clients read (~/.mlflow/credentials; README), copied the same way.
 file_mounts:
   "~/.ray/auth_token": "~/.ray/auth_token"
+  "~/.mlflow/credentials": "~/.mlflow/credentials"
 
 # Run in the container on every node before Ray starts: fail fast, with a message, on a
 # node that is not what this file assumes.
@@ -55,16 +58,22 @@ setup_commands:
   - test -s ~/.ray/auth_token || { echo "no Ray token at ~/.ray/auth_token (see deploy/ray/README.md)"; exit 1; }
   - python -c "import groove_core, services"
 
+head_setup_commands:
+  - test -s ~/.mlflow/credentials || { echo "no MLflow sign-in at ~/.mlflow/credentials (see deploy/ray/README.md)"; exit 1; }
+
 worker_setup_commands:
   - >-
     n=$(python -c "import jax; print(jax.device_count() if jax.default_backend() == 'gpu' else 0)");
     [ "$n" = 8 ] || { echo "expected 8 GPUs on this worker, JAX sees $n"; exit 1; }
 
+# The dashboard (and the job API, the same server) listens on the head's loopback only:
+# reach it through SSH, `ray dashboard deploy/ray/cluster-onprem.yaml` (README). It asks
+# for the Ray token too.
 head_start_ray_commands:
   - ray stop
   - >-
     ulimit -n 65536;
-    ray start --head --port=6379 --num-gpus=0 --dashboard-host=0.0.0.0
+    ray start --head --port=6379 --num-gpus=0 --dashboard-host=127.0.0.1
     --autoscaling-config=~/ray_bootstrap_config.yaml
 
 worker_start_ray_commands:

@@ -646,7 +646,7 @@ def test_compose_mlflow_server_uses_its_postgres_and_minio(pyproject):
         assert endpoint.hostname == "minio" and endpoint.port == 9000, name
         assert services[name]["environment"]["AWS_ACCESS_KEY_ID"] == services["minio"]["environment"]["MINIO_ROOT_USER"]
     assert int(_flag(argv, "--workers")) >= 1
-    assert _flag(argv, "--port") == "5000" and "5000:5000" in mlflow["ports"]
+    assert _flag(argv, "--port") == "5000" and [p.split(":", 1)[1] for p in mlflow["ports"]] == ["5000:5000"]
     assert mlflow["environment"]["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "false"
     assert mlflow["environment"]["MLFLOW_DISABLE_TELEMETRY"] == "true"
     # Health checks, and the server waits for them.
@@ -666,3 +666,140 @@ def test_compose_mlflow_server_uses_its_postgres_and_minio(pyproject):
     assert script[:2] == ["python", "-c"]
     ast.parse(script[2])  # the one-shot bucket script is valid Python
     assert "ARTIFACT_BUCKET" in script[2]
+
+
+# ----------------------------------------------------------------------- security at the edges
+
+AUTH_INI = DEPLOY / "mlflow" / "basic_auth.ini"
+
+
+def _auth_config(monkeypatch, ini_text: str, tmp_path: Path):
+    """MLflow's own reading of a basic-auth config file (no admin password from the env).
+    Its module is loaded alone: the package around it needs Flask-WTF (the server image's
+    mlflow[auth] extra), which clients do not install."""
+    import mlflow.server
+
+    spec = importlib.util.spec_from_file_location(
+        "mlflow_auth_config", Path(mlflow.server.__file__).parent / "auth" / "config.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    read_auth_config = module.read_auth_config
+    path = tmp_path / "basic_auth.ini"
+    path.write_text(ini_text)
+    monkeypatch.setenv("MLFLOW_AUTH_CONFIG_PATH", str(path))
+    monkeypatch.delenv("MLFLOW_AUTH_ADMIN_PASSWORD", raising=False)
+    monkeypatch.delenv("MLFLOW_AUTH_ADMIN_USERNAME", raising=False)
+    return read_auth_config()
+
+
+def _mounted_file(path: str, mounts: dict[str, str]) -> tuple[str, str]:
+    """(volume name, path inside it) of ``path`` under one of ``mounts`` {mount path: volume}."""
+    parent = [m for m in mounts if path.startswith(m.rstrip("/") + "/")]
+    assert len(parent) == 1, f"{path} is on no mounted volume ({sorted(mounts)})"
+    return mounts[parent[0]], path[len(parent[0].rstrip("/")) + 1:]
+
+
+def test_mlflow_k8s_signs_users_in_with_secrets_from_a_secret(mlflow_k8s, monkeypatch, tmp_path):
+    argv = _mlflow_args(mlflow_k8s)
+    assert _flag(argv, "--app-name") == "basic-auth"
+    pod = _by_kind(mlflow_k8s, "Deployment", "mlflow")["spec"]["template"]["spec"]
+    container = pod["containers"][0]
+    env = _env(container)
+    # The admin's password and the CSRF key come from a Secret, never as values here.
+    refs = {name: env[name]["valueFrom"]["secretKeyRef"] for name in
+            ("MLFLOW_AUTH_ADMIN_PASSWORD", "MLFLOW_FLASK_SERVER_SECRET_KEY")}
+    assert all("value" not in env[name] for name in refs)
+    assert {r["name"] for r in refs.values()} == {"mlflow-auth"}
+    # The README's command makes that Secret with both keys.
+    readme = (DEPLOY / "mlflow" / "README.md").read_text()
+    command = re.search(r"kubectl create secret generic mlflow-auth((?:\\\n|[^\n])*)", readme)
+    assert command, "deploy/mlflow/README.md does not create the mlflow-auth Secret"
+    for ref in refs.values():
+        assert f"--from-literal={ref['key']}=" in command.group(1), ref
+    # The config file is the ConfigMap's, the repository's basic_auth.ini word for word.
+    mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    volume, key = _mounted_file(env["MLFLOW_AUTH_CONFIG_PATH"]["value"], mounts)
+    configmap = _by_kind(mlflow_k8s, "ConfigMap", volumes[volume]["configMap"]["name"])
+    assert configmap["data"][key] == AUTH_INI.read_text()
+    config = _auth_config(monkeypatch, configmap["data"][key], tmp_path)
+    assert config.admin_password is None  # no password in the file
+    assert config.admin_username and config.default_permission in ("READ", "NO_PERMISSIONS")
+    # Users live in a claim of their own: not the artifact store, which the server lists.
+    db = urlsplit(config.database_uri)
+    assert db.scheme == "sqlite"
+    volume, _ = _mounted_file(db.path[1:] if db.path.startswith("//") else db.path, mounts)
+    claim = volumes[volume]["persistentVolumeClaim"]["claimName"]
+    _by_kind(mlflow_k8s, "PersistentVolumeClaim", claim)
+    assert volume != mounts[_flag(argv, "--artifacts-destination")]
+
+
+def test_compose_mlflow_signs_users_in_with_secrets_from_dot_env(monkeypatch, tmp_path):
+    raw = _doc(COMPOSE)["services"]["mlflow"]
+    mlflow = _compose_interpolated(raw)
+    assert _flag(mlflow["command"], "--app-name") == "basic-auth"
+    for name in ("MLFLOW_AUTH_ADMIN_PASSWORD", "MLFLOW_FLASK_SERVER_SECRET_KEY"):
+        # Required from .env (`${VAR:?...}`): compose refuses to start without it.
+        var = re.fullmatch(r"\$\{(\w+):\?[^}]+\}", raw["environment"][name])
+        assert var, f"{name} is not a required .env variable"
+        assert re.search(rf"^{var.group(1)}=$", (DEPLOY / "mlflow" / "env.example").read_text(), re.M), var.group(1)
+    mounts = {}
+    for spec in mlflow["volumes"]:
+        source, target = spec.split(":")[:2]
+        mounts[target] = source
+    config_path = mlflow["environment"]["MLFLOW_AUTH_CONFIG_PATH"]
+    assert (COMPOSE.parent / mounts[config_path]).resolve() == AUTH_INI
+    config = _auth_config(monkeypatch, AUTH_INI.read_text(), tmp_path)
+    assert config.admin_password is None
+    db = urlsplit(config.database_uri).path[1:]
+    volume, _ = _mounted_file(db, mounts)
+    assert volume in _doc(COMPOSE)["volumes"]  # a named volume: it outlives the container
+    # The image has the auth extra, at the project's mlflow pin.
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        pin = _pin(tomllib.load(f), "mlflow")
+    extras = [a for run in _dockerfile_runs(DOCKER / "Dockerfile.mlflow") for argv in _pip_installs(run) for a in argv
+              if a.startswith("mlflow[")]
+    assert extras == [f"mlflow[auth]=={pin}"]
+
+
+def test_ray_drivers_sign_in_to_mlflow_as_its_admin(raycluster, mlflow_k8s, monkeypatch, tmp_path):
+    server = _env(_by_kind(mlflow_k8s, "Deployment", "mlflow")["spec"]["template"]["spec"]["containers"][0])
+    config = _auth_config(monkeypatch, AUTH_INI.read_text(), tmp_path)
+    # The driver runs on the head (a RayJob's entrypoint, or `ray job submit`).
+    head = _env(_ray_containers(raycluster["spec"])[0])
+    assert head["MLFLOW_TRACKING_USERNAME"]["value"] == config.admin_username
+    assert head["MLFLOW_TRACKING_PASSWORD"]["valueFrom"] == server["MLFLOW_AUTH_ADMIN_PASSWORD"]["valueFrom"]
+    # On premise: MLflow's credentials file, copied like the Ray token, checked on the head.
+    onprem = _doc(ONPREM)
+    assert onprem["file_mounts"].get("~/.mlflow/credentials") == "~/.mlflow/credentials"
+    assert any("~/.mlflow/credentials" in c for c in onprem["head_setup_commands"])
+    readme = (DEPLOY / "ray" / "README.md").read_text()
+    assert "mlflow_tracking_username" in readme and "mlflow_tracking_password" in readme
+
+
+def test_dashboards_and_servers_listen_inside_only(raycluster, rayjob, mlflow_k8s, ray_start):
+    import ipaddress
+
+    # On premise: the dashboard (and job API) on the head's loopback; `ray dashboard` tunnels.
+    (head,) = [a for a in map(_ray_start_args, _doc(ONPREM)["head_start_ray_commands"]) if a is not None]
+    assert ray_start(head)["dashboard_host"] == "127.0.0.1"
+    assert "ray dashboard deploy/ray/cluster-onprem.yaml" in (DEPLOY / "ray" / "README.md").read_text()
+    # Kubernetes: ClusterIP Services only, no Ingress; reached from outside by port-forward.
+    for spec in (raycluster["spec"], rayjob["spec"]["rayClusterSpec"]):
+        assert spec["headGroupSpec"]["serviceType"] == "ClusterIP"
+        assert not spec["headGroupSpec"].get("enableIngress", False)
+    for path in sorted(DEPLOY.rglob("*.yaml")):
+        for doc in _docs(path):
+            assert doc.get("kind") != "Ingress", path
+            if doc.get("kind") == "Service":
+                assert doc["spec"].get("type", "ClusterIP") == "ClusterIP", (path, doc["metadata"]["name"])
+    # Compose: every published port on one address of the host, loopback unless .env says.
+    raw = _doc(COMPOSE)["services"]
+    published = 0
+    for name, service in _compose_interpolated(raw).items():
+        for port in service.get("ports", []):
+            address = port.rsplit(":", 2)[0] if port.count(":") == 2 else ""
+            assert address and ipaddress.ip_address(address).is_loopback, f"{name} publishes {port} on every address"
+            published += 1
+    assert published >= 2
+    assert raw["mlflow"]["ports"] == ["${MLFLOW_BIND_ADDRESS:-127.0.0.1}:5000:5000"]
