@@ -42,7 +42,7 @@ from env_throughput import emit  # noqa: E402
 
 from groove_core.metatrain import MetaTrainer  # noqa: E402
 from groove_core.phases import take  # noqa: E402
-from services import config  # noqa: E402  (presets and validation only: yaml, no Ray or MLflow)
+from services.config import job as config  # noqa: E402  (presets and validation only: yaml, no Ray or MLflow)
 
 GIB = 1 << 30
 
