@@ -45,6 +45,14 @@ from services.runtime.cluster import actor_env
 SCORER_NICENESS = 10
 
 
+# A directory in this variable (of the Ray workers' environment) makes every scorer keep
+# each job it ran there: the key, levels and seeds it got and the returns it gave. The
+# cache holds only ids, means and counts, and a run's key depends on the refresh it was in
+# (its step's key and its place in that job), so this is what lets a run's antagonist
+# cache be recomputed with its own keys afterwards (tests/integration/test_chaos.py).
+JOURNAL_ENV = "GROOVE_SCORER_JOURNAL"
+
+
 class Scorer:
     """Trains antagonists: one job = the handed-out levels of one refresh."""
 
@@ -52,6 +60,7 @@ class Scorer:
         if niceness:
             os.nice(niceness)
         self.curriculum = trainer_for(cfg).curriculum
+        self.journal = os.environ.get(JOURNAL_ENV) or None
 
     def ready(self) -> bool:
         return True
@@ -62,7 +71,28 @@ class Scorer:
     def score(self, key, levels, seeds) -> np.ndarray:
         """Returns of ``seeds[i]`` antagonist runs on each of ``levels`` ([n, ...]) →
         float32 [Σ seeds]."""
-        return self.curriculum.antagonist_returns(key, levels, np.asarray(seeds))
+        returns = self.curriculum.antagonist_returns(key, levels, np.asarray(seeds))
+        if self.journal is not None:
+            write_job(self.journal, key, levels, seeds, returns)
+        return returns
+
+
+def write_job(directory, key, levels, seeds, returns) -> None:
+    """One job as ``<hash of its inputs>.npz``: a job run again (its scorer died) lands on
+    the same file. Written whole or not at all (a scorer killed mid-write leaves a tmp)."""
+    import hashlib
+
+    arrays = {"key": np.asarray(key), "seeds": np.asarray(seeds), "returns": np.asarray(returns)}
+    arrays.update({f"level_{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(levels))})
+    digest = hashlib.sha1()
+    for name in sorted(arrays):
+        if name != "returns":
+            digest.update(name.encode() + np.ascontiguousarray(arrays[name]).tobytes())
+    path = os.path.join(directory, digest.hexdigest() + ".npz")
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
 
 
 def start_scorer(cfg: MetaTrainConfig, cpus: float):
