@@ -118,3 +118,27 @@ def test_local_pool_is_the_synchronous_core(trainer):
         assert book.in_flight == 0
         assert_trees_equal(book.cache(), want)
     assert book.waits == 0
+
+
+def test_journal_keeps_each_job_once_and_recomputes(trainer, tmp_path, monkeypatch):
+    """With `JOURNAL_ENV` set, a scorer writes each job it ran (key, levels, seeds,
+    returns); the same job run again (its first scorer died) lands on the same file, and
+    the core recomputes its returns from what was written."""
+    from services.training.scorers import JOURNAL_ENV
+
+    monkeypatch.setenv(JOURNAL_ENV, str(tmp_path))
+    scorer = Scorer(trainer.cfg)
+    key, _, restarts, _ = refreshes(trainer, count=1, seed=2)[0]
+    seeds = np.array([2, 0, 1, 2])
+    returns = scorer.score(key, restarts.levels, seeds)
+    Scorer(trainer.cfg).score(key, restarts.levels, seeds)  # a rerun of the same job
+    (path,) = tmp_path.glob("*.npz")
+    with np.load(path) as z:
+        assert np.array_equal(z["key"], key) and np.array_equal(z["seeds"], seeds)
+        assert np.array_equal(z["returns"], returns) and returns.shape == (5,)
+        leaves = [z[f"level_{i}"] for i in range(len(jax.tree.leaves(restarts.levels)))]
+    levels = jax.tree.unflatten(jax.tree.structure(restarts.levels), leaves)
+    assert_trees_equal(levels, restarts.levels)
+    assert np.array_equal(trainer.curriculum.antagonist_returns(key, levels, seeds), returns)
+    scorer.score(key, restarts.levels, np.array([1, 1, 1, 1]))  # another job: another file
+    assert len(list(tmp_path.glob("*.npz"))) == 2 and not list(tmp_path.glob("*.tmp"))
