@@ -10,7 +10,8 @@ stepping on gives exactly what the uninterrupted run would have.
 
 Saves are asynchronous (orbax copies the arrays to the host, then writes in a thread);
 orbax writes into a temporary directory and renames it only when complete, so a process
-killed mid-save leaves no half checkpoint behind. Damage after that (a truncated or
+killed mid-save, or a save that ran out of disk, leaves no half checkpoint behind: only a
+``<step>.orbax-checkpoint-tmp`` directory, never listed, which the next writer removes. Damage after that (a truncated or
 deleted file) is caught on restore — orbax refuses it or the checksum disagrees — and
 the previous checkpoint is used, with a `CheckpointWarning`.
 """
@@ -27,6 +28,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from services import disk
 from services.errors import RuntimeFailure
 from services.retention import Validation
 
@@ -70,18 +72,25 @@ def abstract_state(job):
 
 
 class Checkpointer:
-    """One run's checkpoint directory (``<dir>/<step>/{state,meta}``)."""
+    """One run's checkpoint directory (``<dir>/<step>/{state,meta}``); ``writer``: this is
+    the run's one writing process (`groove train`, holding the tracker lock)."""
 
-    def __init__(self, directory: str | Path, max_to_keep: int = 3):
+    def __init__(self, directory: str | Path, max_to_keep: int = 3, writer: bool = False):
         self.directory = Path(directory).expanduser().resolve()
         self.directory.mkdir(parents=True, exist_ok=True)
         self.max_to_keep = max_to_keep
+        if writer:  # its saves' failures on a full disk come back to it, to say in one line
+            disk.quiet_orbax_when_full()
         # Retention: the latest `max_to_keep`, the best validated step, and steps whose
         # validation score is still on its way (`services.retention`).
         self.validation = Validation(self.directory)
         self._manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(preservation_policy=self.validation.policy(max_to_keep), create=True),
+            # The run's one writer (its tracker lock says so) removes what a save that
+            # failed left (``<step>.orbax-checkpoint-tmp``, never listed as a step: a full
+            # disk, a kill mid-save); a reader must not, since it may be a live save.
+            options=ocp.CheckpointManagerOptions(preservation_policy=self.validation.policy(max_to_keep), create=True,
+                                                 cleanup_tmp_directories=writer),
         )
         self._verified: dict[int, str] = {}  # step -> checksum of copies `restore` checked
 

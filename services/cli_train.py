@@ -26,7 +26,7 @@ import time
 import warnings
 from pathlib import Path
 
-from services import paths
+from services import disk, paths
 from services.cli_common import connect_ray, register_run, run_directory, setup_jax_cache
 from services.errors import RuntimeFailure, UsageError, logged_failure
 from services.presets import DEFAULT_PRESET, PRESETS
@@ -175,6 +175,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     from services import checkpoints, config, tracking
     from services.coordinator import Coordinator
     from services.devices import device_names
+    from services.progress import TrainProgress
 
     job = plan.job
     logged = None
@@ -209,17 +210,9 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
 
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     tracker = tracking.Tracker(client, run_id, ckpt_dir, logged=logged)
-    tracker.spool.write_record(run_id, uri)
     artifacts = ckpt_dir / "artifacts"
-    artifacts.mkdir(exist_ok=True)
-    (artifacts / "config.yaml").write_text(config.to_yaml(job))
-    (artifacts / "checkpoints.txt").write_text(
-        f"{ckpt_dir}\n\nresume with: groove train --resume {run_id} --tracking-uri {uri}\n"
-    )
-    tracker.log_artifact(artifacts / "config.yaml")
-    tracker.log_artifact(artifacts / "checkpoints.txt")
 
-    status, code, final = "FAILED", 1, None
+    status, code, final, reason = "FAILED", 1, None, None
     hook = None
     system = None
     if job.system_metrics_every_s:
@@ -229,8 +222,17 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     stop = threading.Event()
     restore_sigint = _install_sigint(stop)
     try:
+        # The first writes into the checkpoint directory: a full disk fails here already.
+        tracker.spool.write_record(run_id, uri)
+        artifacts.mkdir(exist_ok=True)
+        (artifacts / "config.yaml").write_text(config.to_yaml(job))
+        (artifacts / "checkpoints.txt").write_text(
+            f"{ckpt_dir}\n\nresume with: groove train --resume {run_id} --tracking-uri {uri}\n"
+        )
+        for name in ("config.yaml", "checkpoints.txt"):
+            tracker.log_artifact(artifacts / name)
         setup_jax_cache()
-        checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep)
+        checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep, writer=True)
         meta = {
             "config": config.to_dict(job),
             "run_id": run_id,
@@ -266,7 +268,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
                     _say(f"groove train: resumed at meta-step {start}")
                 else:
                     start = coord.start_fresh()
-                bar = _ProgressBar(job.max_steps, start)
+                bar = TrainProgress(job.max_steps, start)
                 try:
                     stopped = coord.run(stop, on_step=bar.update)
                 finally:
@@ -283,18 +285,25 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             final = _final_line(step, run_id, uri, hook)
             if registrar is not None:
                 _register_eta(registrar, ckpt_dir)
-    except (UsageError, RuntimeFailure):
+    except (UsageError, RuntimeFailure) as e:
+        reason = str(e)
         raise
     except KeyboardInterrupt:
         status, code = "KILLED", 130
         raise
     except Exception as e:
-        raise logged_failure("training", e, ckpt_dir / "error.log") from None
+        failure = (RuntimeFailure(disk.failure_line(ckpt_dir, f"groove train --resume {ckpt_dir}")) if disk.is_full(e)
+                   else logged_failure("training", e, ckpt_dir / "error.log"))  # full: stop (docs/cluster.md)
+        reason = str(failure)
+        raise failure from None
     finally:
         restore_sigint()
         if system is not None:
             system.close()
         owed = _close_tracker(tracker, status, job.tracking_wait_s if status == "FINISHED" else 0.0, uri)
+        # The line a failed run ended with, as a tag (kept after a resume: why it stopped).
+        if reason is not None and (err := tracking.set_tag(client, run_id, "groove.failure", reason)):
+            _show_warning(f"could not tag the run with its failure: {err}", UserWarning, "", 0)
     if owed:
         raise RuntimeFailure(
             f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} kept in "
@@ -421,26 +430,3 @@ def _install_sigint(stop: threading.Event):
 
     return restore
 
-
-class _ProgressBar:
-    """meta-step, the rate and ETA (tqdm's own), mean lifetime return and mean regret."""
-
-    def __init__(self, total: int, initial: int):
-        from tqdm import tqdm
-
-        self.bar = tqdm(
-            total=total, initial=initial, desc="meta-train", unit="step", file=sys.stderr,
-            dynamic_ncols=True, mininterval=1.0, smoothing=0.1,
-        )
-        self.ret = self.regret = float("nan")
-
-    def update(self, report) -> None:
-        m = report.metrics
-        self.ret = m.get("lifetime/return", self.ret)
-        self.regret = m.get("lifetime/regret", self.regret)
-        # One rate: tqdm's own (smoothed steps/s or s/step); the postfix holds the science.
-        self.bar.set_postfix({"return": f"{self.ret:.3f}", "regret": f"{self.regret:.3f}"}, refresh=False)
-        self.bar.update(1)
-
-    def close(self) -> None:
-        self.bar.close()

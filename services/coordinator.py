@@ -15,6 +15,7 @@ between steps: the step in flight finishes and is checkpointed.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -26,7 +27,7 @@ import jax
 import numpy as np
 
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
-from services import checkpoints
+from services import checkpoints, disk
 from services.config import TrainJobConfig
 from services.raw_series import RawSeries
 
@@ -157,6 +158,7 @@ class Coordinator:
         window = _Window(self.trainer.transitions_per_step())
         raw = RawSeries(self.artifact_dir / "series", engine.step_count)
         first = True
+        failure = None
         try:
             while engine.step_count < job.max_steps and not stop.is_set():
                 t0 = time.perf_counter()
@@ -178,15 +180,24 @@ class Coordinator:
                     self.metatest.on_step(step, engine.eta)
                 if on_step is not None:
                     on_step(StepReport(step, metrics, dt))
+        except BaseException as e:
+            failure = e
+            raise
         finally:
             # However the loop ends (done, stopped, or an error after a good step), the
             # last complete state is on disk.
             if self.tracker is not None and window.steps:
                 self.tracker.log_metrics(window.flush(), engine.step_count)
-            if self.last_saved != engine.step_count and getattr(engine, "consistent", True):
-                self.checkpoint()
-            self._upload_series(raw)
-            self.checkpointer.wait()
+            if disk.is_full(failure):
+                # Nothing more fits: writing would only replace the error with another.
+                # A save still in flight ends (and fails) before the error goes up.
+                with contextlib.suppress(Exception):
+                    self.checkpointer.wait()
+            else:
+                if self.last_saved != engine.step_count and getattr(engine, "consistent", True):
+                    self.checkpoint()
+                self._upload_series(raw)
+                self.checkpointer.wait()
             if self.metatest is not None and engine.step_count >= job.max_steps:
                 self.metatest.collect(wait=True)  # the run's last meta-test points
                 self.checkpointer.apply_retention()

@@ -36,6 +36,10 @@ def logged_failure(what: str, error: BaseException, log: Path) -> RuntimeFailure
     ``except`` block and raise what it returns ``from None``."""
     import traceback
 
-    log.parent.mkdir(parents=True, exist_ok=True)
-    log.write_text(traceback.format_exc())
-    return RuntimeFailure(f"{what} failed: {' '.join(str(error).split())[:200]} (traceback in {log})")
+    try:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(traceback.format_exc())
+        where = f"traceback in {log}"
+    except OSError as e:  # e.g. the disk that holds it is full: the line still goes out
+        where = f"traceback not written to {log}: {e.strerror or e}"
+    return RuntimeFailure(f"{what} failed: {' '.join(str(error).split())[:200]} ({where})")

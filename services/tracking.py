@@ -46,6 +46,7 @@ SPOOL_NAME = METRICS_NAME
 WAIT_RETRY_S = 2.0  # how often a closing tracker knocks on a store that does not answer
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 MAX_PARAMS = 100  # ... and on params per call
+MAX_TAG = 8000  # ... and on the length of a tag value
 
 
 class TrackingWarning(UserWarning):
@@ -419,6 +420,15 @@ def reopen_run(client, run_id: str) -> dict[str, set[int]]:
         raise RuntimeFailure(f"MLflow run {run_id} not found in the tracking store: {_one_line(e)}") from None
     client.update_run(run_id, status="RUNNING")
     return logged_steps(client, run_id, run.data.metrics)
+
+
+def set_tag(client, run_id: str, key: str, value: str) -> str | None:
+    """Set one tag of the run; the store's refusal in one line, None when it took it."""
+    try:
+        client.set_tag(run_id, key, value[:MAX_TAG])
+    except Exception as e:
+        return _one_line(e, 200)
+    return None
 
 
 def logged_steps(client, run_id: str, keys) -> dict[str, set[int]]:
