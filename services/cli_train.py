@@ -306,8 +306,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             _show_warning(f"could not tag the run with its failure: {err}", UserWarning, "", 0)
     if owed:
         raise RuntimeFailure(
-            f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} kept in "
-            f"{tracker.spool.dir}; send them with: {_sync_command(run_id, uri)}"
+            f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} {_owed_where(tracker, uri)}"
         )
     if final:
         _say(final)  # the last line: what came out, and what to do next
@@ -392,9 +391,14 @@ def _close_tracker(tracker, status: str, wait_s: float, uri: str):
         warnings.simplefilter("ignore", TrackingWarning)
         owed = tracker.close(status, wait_s=wait_s, on_wait=lambda msg: _say(f"groove train: {msg}"))
     if owed and status != "FINISHED":
-        _show_warning(f"{owed.describe()} not yet in MLflow; kept in {tracker.spool.dir}; "
-                      f"send them with: {_sync_command(tracker.run_id, uri)}", TrackingWarning, "", 0)
+        _show_warning(f"{owed.describe()} not yet in MLflow; {_owed_where(tracker, uri)}", TrackingWarning, "", 0)
     return owed if status == "FINISHED" else None
+
+
+def _owed_where(tracker, uri: str) -> str:
+    if tracker.spool.error is not None:  # its disk is full, most likely with the store's
+        return f"lost: the spool in {tracker.spool.dir} could not be written ({tracker.spool.error})"
+    return f"kept in {tracker.spool.dir}; send them with: {_sync_command(tracker.run_id, uri)}"
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):

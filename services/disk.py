@@ -20,7 +20,8 @@ from pathlib import Path
 
 _ERRNOS = {errno.ENOSPC, errno.EDQUOT}
 # How tensorstore and orbax word it when they pass the failure on as text.
-_TEXTS = ("No space left on device", "Disk quota exceeded", "os_error_code='28'", "os_error_code='122'")
+_TEXTS = ("No space left on device", "Disk quota exceeded", "os_error_code='28'", "os_error_code='122'",
+          "database or disk is full")  # the last: sqlite's, for a local MLflow store on the same disk
 
 
 def is_full(error: BaseException | None) -> bool:
@@ -88,8 +89,11 @@ def failure_line(directory: Path, resume: str) -> str:
 def quiet_orbax_when_full() -> None:
     """Keep what a save that failed on a full disk prints by itself off stderr, once per
     process: orbax's error log (absl's logger), asyncio's "exception was never retrieved"
-    for the save's other writes, and tensorstore's late callbacks (below)."""
-    for name in ("absl", "asyncio"):
+    for the save's other writes, tensorstore's late callbacks (below), and a local sqlite
+    MLflow store's error log when it is on the same disk."""
+    # mlflow.store.db.utils logs each failed write of a sqlite store with its traceback;
+    # the tracker retries it, and says at the end what was not sent.
+    for name in ("absl", "asyncio", "mlflow.store.db.utils"):
         logger = logging.getLogger(name)
         if not any(isinstance(f, QuietWhenFull) for f in logger.filters):
             logger.addFilter(QuietWhenFull())

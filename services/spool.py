@@ -11,12 +11,16 @@ neither a crash nor an outage that outlasts the run loses any of it:
     .tracker.lock           held (flock) by the one live tracker of the run
 
 Every write replaces a file atomically or appends and fsyncs, so a kill mid-write leaves
-at worst one torn last line, which the loader skips.
+at worst one torn last line, which the loader skips. A write that fails (a full disk, the
+one a local store is on too) is not raised but remembered in ``Spool.error``: the tracker
+keeps what it owes in memory and goes on retrying the store, and says at the end what
+could not be kept.
 """
 
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import os
 from dataclasses import dataclass
@@ -63,6 +67,17 @@ class Owed:
         return ", ".join(parts[:-1]) + " and " + parts[-1]
 
 
+def _tolerant(write):
+    @functools.wraps(write)
+    def wrapper(self, *args):
+        try:
+            write(self, *args)
+        except OSError as e:
+            self.error = e.strerror or str(e)
+
+    return wrapper
+
+
 class Spool:
     """The owed files of one run directory."""
 
@@ -75,6 +90,7 @@ class Spool:
         self.record = self.dir / RECORD_NAME
         self.registry = self.dir / REGISTRY_NAME
         self._lock_file = None
+        self.error: str | None = None  # why the last write that failed did
 
     def acquire(self) -> None:
         """Take the run's tracker lock; RuntimeFailure when a live process holds it (the
@@ -97,12 +113,14 @@ class Spool:
 
     # -- metric rows ------------------------------------------------------------------
 
+    @_tolerant
     def append_rows(self, rows) -> None:
         with open(self.metrics, "a") as f:
             f.write("".join(map(_row_line, rows)))
             f.flush()
             os.fsync(f.fileno())
 
+    @_tolerant
     def replace_rows(self, rows) -> None:
         _replace_lines(self.metrics, map(_row_line, rows))
 
@@ -117,6 +135,7 @@ class Spool:
 
     # -- artifacts --------------------------------------------------------------------
 
+    @_tolerant
     def replace_artifacts(self, artifacts) -> None:
         _replace_lines(self.artifacts, (json.dumps({"local": a.local, "artifact_path": a.artifact_path}) + "\n"
                                         for a in artifacts))
@@ -131,6 +150,7 @@ class Spool:
 
     # -- the final status, the registration and the run record -----------------------
 
+    @_tolerant
     def owe_status(self, status: str) -> None:
         _replace(self.status, json.dumps({"status": status}))
 
@@ -140,6 +160,7 @@ class Spool:
     def status_sent(self) -> None:
         self.status.unlink(missing_ok=True)
 
+    @_tolerant
     def owe_registration(self, name: str) -> None:
         _replace(self.registry, json.dumps({"name": name}))
 
@@ -149,6 +170,7 @@ class Spool:
     def registered(self) -> None:
         self.registry.unlink(missing_ok=True)
 
+    @_tolerant
     def write_record(self, run_id: str, tracking_uri: str) -> None:
         _replace(self.record, json.dumps({"run_id": run_id, "tracking_uri": tracking_uri}))
 

@@ -175,8 +175,8 @@ class Tracker:
     only the thread uses it after construction, until `close`.
 
     Each (metric, step) reaches the store once. ``logged`` holds what the store already
-    has (a resumed run redoes the steps after its last checkpoint: they are not logged
-    again). A batch whose reply was lost may have landed, and so may the rows of a spool
+    has, and the spool's rows are added to it (a resumed run redoes the steps after its
+    last checkpoint: they are not logged again). A batch whose reply was lost may have landed, and so may the rows of a spool
     left by an earlier process: before such rows are sent again, the store is asked which
     of their steps it holds, and those are dropped.
     """
@@ -202,6 +202,8 @@ class Tracker:
         self.last_error: str | None = None
         rows = self.spool.load_rows()
         self._pending.extend(rows)
+        for key, _, _, step in rows:  # a resumed run computes these steps again: they go once, from here
+            self._logged.setdefault(key, set()).add(step)
         self._spooled = self._unsure = len(rows)
         self._thread = threading.Thread(target=self._loop, name="groove-tracking", daemon=True)
         self._thread.start()
@@ -259,8 +261,9 @@ class Tracker:
         owed = Owed(unsent, len(self._artifacts), None if told else status)
         if owed:
             warnings.warn(
-                f"MLflow unreachable ({self.last_error}): {owed.describe()} kept in {self.spool.dir}; "
-                f"`groove sync {self.run_id}` sends them",  # the CLI says it with the store's URI
+                f"MLflow unreachable ({self.last_error}): {owed.describe()} " + (
+                    f"kept in {self.spool.dir}; `groove sync {self.run_id}` sends them" if self.spool.error is None
+                    else f"lost: the spool in {self.spool.dir} could not be written ({self.spool.error})"),
                 TrackingWarning,
                 stacklevel=2,
             )

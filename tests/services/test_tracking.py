@@ -210,6 +210,34 @@ def test_a_resumed_run_does_not_log_the_steps_the_store_has(client, run_id, tmp_
     assert history(client, run_id, "meta/loss") == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 4.0), (5, 5.0), (6, 60.0), (7, 70.0)]
 
 
+def test_a_resumed_run_does_not_log_again_the_steps_its_spool_still_owes(client, run_id, tmp_path):
+    """A process that stopped with rows it could not send (its store and disk full, say)
+    left them in the spool; the resumed run computes those steps again. Each goes once."""
+    Spool(tmp_path / "ckpt").append_rows([("meta/loss", 5.0, 1, 5), ("meta/loss", 6.0, 1, 6)])
+    logged = tracking.reopen_run(client, run_id)  # the store has none of them
+    again = Tracker(client, run_id, tmp_path / "ckpt", logged=logged)
+    for step in range(5, 8):
+        again.log_metrics({"meta/loss": float(step)}, step)
+    assert again.flush(60) and not again.close()
+    assert history(client, run_id, "meta/loss") == [(5, 5.0), (6, 6.0), (7, 7.0)]
+
+
+def test_a_spool_that_cannot_be_written_is_said_not_raised(client, run_id, tmp_path):
+    """Its disk is full (here: its files cannot be created): the tracker thread lives on,
+    and what it owes is said to be lost, not kept."""
+    flaky = Flaky(client)
+    flaky.down.set()
+    spool_dir = tmp_path / "ckpt"
+    t = Tracker(flaky, run_id, spool_dir, retry_s=0.05, max_retry_s=0.1)
+    (spool_dir / tracking.SPOOL_NAME).mkdir()  # every write of the metrics spool now fails
+    t.log_metrics({"meta/loss": 1.0}, 1)
+    t.flush(0.5)
+    assert t._thread.is_alive()
+    with pytest.warns(TrackingWarning, match="1 metric values and the FINISHED status lost: the spool in"):
+        owed = t.close(timeout=1)
+    assert owed.metrics == 1 and t.spool.error
+
+
 def test_one_live_tracker_per_run_directory(client, run_id, tmp_path):
     t = Tracker(client, run_id, tmp_path / "ckpt")
     with pytest.raises(RuntimeFailure, match="another live process is tracking"):
