@@ -11,9 +11,10 @@ stepping on gives exactly what the uninterrupted run would have.
 Saves are asynchronous (orbax copies the arrays to the host, then writes in a thread);
 orbax writes into a temporary directory and renames it only when complete, so a process
 killed mid-save, or a save that ran out of disk, leaves no half checkpoint behind: only a
-``<step>.orbax-checkpoint-tmp`` directory, never listed, which the next writer removes. Damage after that (a truncated or
-deleted file) is caught on restore — orbax refuses it or the checksum disagrees — and
-the previous checkpoint is used, with a `CheckpointWarning`.
+``<step>.orbax-checkpoint-tmp`` directory, never listed, which the next writer removes.
+Damage after that (a truncated or deleted file) is caught on restore — orbax refuses it
+or the checksum disagrees — and the previous checkpoint is used, with a
+`CheckpointWarning`.
 """
 
 from __future__ import annotations

@@ -19,9 +19,9 @@ import sys
 from pathlib import Path
 
 _ERRNOS = {errno.ENOSPC, errno.EDQUOT}
-# How tensorstore and orbax word it when they pass the failure on as text.
+# How tensorstore, orbax and sqlite word it when they pass the failure on as text.
 _TEXTS = ("No space left on device", "Disk quota exceeded", "os_error_code='28'", "os_error_code='122'",
-          "database or disk is full")  # the last: sqlite's, for a local MLflow store on the same disk
+          "database or disk is full")
 
 
 def is_full(error: BaseException | None) -> bool:
@@ -119,8 +119,9 @@ class _LateCallbacks:
 
 
 class QuietWhenFull(logging.Filter):
-    """Drops orbax's own error log (with traceback) of a save thread that failed on a full
-    disk: that failure is re-raised to the caller and said there in one line."""
+    """Drops a log record (with its traceback) of a write that failed on a full disk —
+    orbax's save thread, asyncio's unretrieved task, sqlite's failed write: the failure
+    reaches the caller, which says it in one line."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
