@@ -26,7 +26,7 @@ from pathlib import Path
 
 from services.cli.common import MetaTrainProgress, install_stop_signals, register_run, run_directory, show_warning
 from services.config.presets import DEFAULT_PRESET, PRESETS
-from services.runtime import paths
+from services.runtime import disk, paths
 from services.runtime.cluster import connect_ray
 from services.runtime.errors import RuntimeFailure, UsageError, logged_failure, one_line
 from services.runtime.jax_cache import setup_jax_cache
@@ -214,17 +214,9 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
 
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     tracker = tracking.Tracker(client, run_id, ckpt_dir, logged=logged)
-    tracker.spool.write_record(run_id, uri)
     artifacts = ckpt_dir / "artifacts"
-    artifacts.mkdir(exist_ok=True)
-    (artifacts / "config.yaml").write_text(config.to_yaml(job))
-    (artifacts / "checkpoints.txt").write_text(
-        f"{ckpt_dir}\n\nresume with: groove train --resume {run_id} --tracking-uri {uri}\n"
-    )
-    tracker.log_artifact(artifacts / "config.yaml")
-    tracker.log_artifact(artifacts / "checkpoints.txt")
 
-    status, code, final = "FAILED", 1, None
+    status, code, final, reason = "FAILED", 1, None, None
     hook = None
     system = None
     if job.system_metrics_every_s:
@@ -235,8 +227,17 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     restore_sigint = install_stop_signals(
         stop, "groove train: interrupted; finishing this meta-step and writing a checkpoint (Ctrl-C again to abort)")
     try:
+        # The first writes into the checkpoint directory: a full disk fails here already.
+        tracker.spool.write_record(run_id, uri)
+        artifacts.mkdir(exist_ok=True)
+        (artifacts / "config.yaml").write_text(config.to_yaml(job))
+        (artifacts / "checkpoints.txt").write_text(
+            f"{ckpt_dir}\n\nresume with: groove train --resume {run_id} --tracking-uri {uri}\n"
+        )
+        for name in ("config.yaml", "checkpoints.txt"):
+            tracker.log_artifact(artifacts / name)
         setup_jax_cache()
-        checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep)
+        checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep, writer=True)
         meta = {
             "config": config.to_dict(job),
             "run_id": run_id,
@@ -289,22 +290,28 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             final = _final_line(step, run_id, uri, hook)
             if registrar is not None:
                 _register_eta(registrar, ckpt_dir)
-    except (UsageError, RuntimeFailure):
+    except (UsageError, RuntimeFailure) as e:
+        reason = str(e)
         raise
     except KeyboardInterrupt:
         status, code = "KILLED", 130
         raise
     except Exception as e:
-        raise logged_failure("training", e, ckpt_dir / "error.log") from None
+        failure = (RuntimeFailure(disk.failure_line(ckpt_dir, f"groove train --resume {ckpt_dir}")) if disk.is_full(e)
+                   else logged_failure("training", e, ckpt_dir / "error.log"))  # full: stop (docs/cluster.md)
+        reason = str(failure)
+        raise failure from None
     finally:
         restore_sigint()
         if system is not None:
             system.close()
         owed = _close_tracker(tracker, status, job.tracking_wait_s if status == "FINISHED" else 0.0, uri)
+        # The line a failed run ended with, as a tag (kept after a resume: why it stopped).
+        if reason is not None and (err := tracking.set_tag(client, run_id, "groove.failure", reason)):
+            show_warning(f"could not tag the run with its failure: {err}", UserWarning, "", 0)
     if owed:
         raise RuntimeFailure(
-            f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} kept in "
-            f"{tracker.spool.dir}; send them with: {_sync_command(run_id, uri)}"
+            f"MLflow at {uri} still unreachable after {job.tracking_wait_s:g} s: {owed.describe()} {_owed_where(tracker, uri)}"
         )
     if final:
         _say(final)  # the last line: what came out, and what to do next
@@ -389,6 +396,11 @@ def _close_tracker(tracker, status: str, wait_s: float, uri: str):
         warnings.simplefilter("ignore", TrackingWarning)
         owed = tracker.close(status, wait_s=wait_s, on_wait=lambda msg: _say(f"groove train: {msg}"))
     if owed and status != "FINISHED":
-        show_warning(f"{owed.describe()} not yet in MLflow; kept in {tracker.spool.dir}; "
-                      f"send them with: {_sync_command(tracker.run_id, uri)}", TrackingWarning, "", 0)
+        show_warning(f"{owed.describe()} not yet in MLflow; {_owed_where(tracker, uri)}", TrackingWarning, "", 0)
     return owed if status == "FINISHED" else None
+
+
+def _owed_where(tracker, uri: str) -> str:
+    if tracker.spool.error is not None:  # its disk is full, most likely with the store's
+        return f"lost: the spool in {tracker.spool.dir} could not be written ({tracker.spool.error})"
+    return f"kept in {tracker.spool.dir}; send them with: {_sync_command(tracker.run_id, uri)}"

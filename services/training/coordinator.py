@@ -15,6 +15,7 @@ between steps: the step in flight finishes and is checkpointed.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -28,6 +29,7 @@ import numpy as np
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
 from services import checkpoints
 from services.config.job import TrainJobConfig
+from services.runtime import disk
 from services.tracking.raw_series import RawSeries
 from services.training.engine import LocalEngine
 
@@ -122,6 +124,7 @@ class Coordinator:
         window = _Window(self.trainer.transitions_per_step())
         raw = RawSeries(self.artifact_dir / "series", engine.step_count)
         first = True
+        failure = None
         try:
             while engine.step_count < job.max_steps and not stop.is_set():
                 t0 = time.perf_counter()
@@ -143,15 +146,24 @@ class Coordinator:
                     self.metatest.on_step(step, engine.eta)
                 if on_step is not None:
                     on_step(StepReport(step, metrics, dt))
+        except BaseException as e:
+            failure = e
+            raise
         finally:
             # However the loop ends (done, stopped, or an error after a good step), the
             # last complete state is on disk.
             if self.tracker is not None and window.steps:
                 self.tracker.log_metrics(window.flush(), engine.step_count)
-            if self.last_saved != engine.step_count and engine.consistent:
-                self.checkpoint()
-            self._upload_series(raw)
-            self.checkpointer.wait()
+            if disk.is_full(failure):
+                # Nothing more fits: writing would only replace the error with another.
+                # A save still in flight ends (and fails) before the error goes up.
+                with contextlib.suppress(Exception):
+                    self.checkpointer.wait()
+            else:
+                if self.last_saved != engine.step_count and engine.consistent:
+                    self.checkpoint()
+                self._upload_series(raw)
+                self.checkpointer.wait()
             if self.metatest is not None and engine.step_count >= job.max_steps:
                 self.metatest.collect(wait=True)  # the run's last meta-test points
                 self.checkpointer.apply_retention()
