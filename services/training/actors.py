@@ -31,6 +31,7 @@ from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.phases import merge_ended
 from services.runtime.cluster import actor_env
+from services.training import placement
 
 
 class LearnerWorker:
@@ -53,6 +54,10 @@ class LearnerWorker:
             self._replicated = NamedSharding(self.mesh, PartitionSpec())
         self.life: lt.Lifetimes | None = None
         self._faults: list[str] = []
+
+    def __repr__(self) -> str:
+        # Ray names the actor by this in its logs, the dashboard and `ray list actors`.
+        return f"LearnerWorker(rows {self.offset}-{self.offset + self.size - 1})"
 
     def ready(self) -> bool:
         return True
@@ -248,14 +253,18 @@ class LevelBufferWorker:
 def learner_actor(use_gpu: bool, cpus: float):
     """`LearnerWorker` as a Ray actor with ``cpus`` CPUs (fractional, so more learners than
     cores can share a small machine) and, on GPU clusters, one GPU each. The CPU share is
-    the same either way: it is what lets the buffer and scorers fit beside the learners."""
+    the same either way: it is what lets the buffer and scorers fit beside the learners.
+    Spread over the nodes, never pinned (`services.training.placement`)."""
     import ray
 
     opts = {"num_gpus": 1, "num_cpus": cpus} if use_gpu else {"num_cpus": cpus}
-    return ray.remote(**opts, max_restarts=0, runtime_env={"env_vars": actor_env()})(LearnerWorker)
+    return ray.remote(**opts, max_restarts=0, scheduling_strategy=placement.SPREAD,
+                      runtime_env={"env_vars": actor_env()})(LearnerWorker)
 
 
 def level_buffer_actor(cpus: float):
+    """`LevelBufferWorker` as a Ray actor, on Ray's default placement (the driver's node
+    while it has room: `services.training.placement`)."""
     import ray
 
     return ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(LevelBufferWorker)

@@ -8,10 +8,17 @@
   exactly as ended rows restart. From then on the run is a valid run, but no longer the
   one an uninterrupted run would have given.
 * The buffer actor found dead is recreated from the buffer and antagonist cache of the
-  last snapshot (kept in the object store, not here), with the in-flight record the
+  last checkpoint: the coordinator takes a snapshot only to checkpoint it, and the engine
+  keeps that snapshot's buffer and cache in the object store (owned by the driver, so
+  it outlives any other node; not read back from disk). Then the in-flight record the
   learners hold now, the id counter moved past every id handed out, and the antagonists
   of live levels missing from that cache trained again. What happened to the buffer
-  since the snapshot is lost.
+  since that checkpoint is lost.
+* A node that goes takes all of these at once. A call on an actor of a lost node fails
+  as soon as its connection does (`ActorUnavailableError`), before Ray declares the node
+  dead; replacements are sized from the CPUs free on the nodes left
+  (`services.training.placement`), and one that Ray placed on the lost node before it
+  was declared dead dies with it and is replaced again.
 Fault-path keys are the current key folded with a count of faults: not part of the
 uninterrupted run's key stream.
 """
@@ -23,19 +30,34 @@ import dataclasses
 import jax
 import numpy as np
 
+from services.training import placement
+
 
 @dataclasses.dataclass
 class FaultLog:
     dead: set = dataclasses.field(default_factory=set)  # learners found dead, not yet replaced
     learners_replaced: int = 0
     buffer_restores: int = 0
+    buffer_restored_from: int = -1  # the checkpoint step of the last restore (-1: none)
 
-    def metrics(self, lost_rows: int) -> dict:
-        return {
+    def metrics(self, lost_rows: int, answered: int) -> dict:
+        out = {
             "fault/learners_replaced": self.learners_replaced,
             "fault/buffer_restores": self.buffer_restores,
             "fault/lost_lifetimes": lost_rows,
+            "fault/learners_answered": answered,  # learners whose gradient this step averaged
         }
+        if self.buffer_restored_from >= 0:
+            out["fault/buffer_restored_from"] = self.buffer_restored_from
+        return out
+
+
+def lost_errors() -> tuple:
+    """What a call on an actor that is gone raises: the actor's death (or, its node lost,
+    its connection), or its result lost with that node's object store."""
+    import ray
+
+    return ray.exceptions.RayActorError, ray.exceptions.ObjectLostError
 
 
 def wait(engine) -> None:
@@ -47,7 +69,7 @@ def wait(engine) -> None:
     for who, ref in pending:
         try:
             ray.get(ref)
-        except ray.exceptions.RayActorError:
+        except lost_errors():
             if who < 0:
                 buffer_died = True
             else:
@@ -62,7 +84,7 @@ def call_buffer(engine, method: str, *args):
 
     try:
         return ray.get(getattr(engine.buffer, method).remote(*args))
-    except ray.exceptions.RayActorError:
+    except lost_errors():
         restore_buffer(engine)
         return ray.get(getattr(engine.buffer, method).remote(*args))
 
@@ -79,21 +101,23 @@ def curriculum_call(engine, key, antagonist_key, lost_rows, ended_refs):
         )
         try:
             return restarts, ray.get(report)
-        except ray.exceptions.RayActorError:
+        except lost_errors():
             restore_buffer(engine)
 
 
 def replace_learners(engine, dead, restarts) -> None:
     """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
-    (a ref of the `Restarts` that handed their rows new levels)."""
+    (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
+    free now."""
     import ray
 
+    cpus = placement.replacement_share(len(dead), engine.cpu_share)
     for i in dead:
         try:
             ray.kill(engine.learners[i])
         except Exception:  # already gone
             pass
-        engine.learners[i] = engine.new_learner(i)
+        engine.learners[i] = engine.new_learner(i, cpus)
         engine.pending.append((i, engine.learners[i].start_fresh.remote(restarts)))
         engine.faults.learners_replaced += 1
         engine.faults.dead.discard(i)
@@ -125,24 +149,33 @@ def gather_lifetimes(engine) -> list:
         for i, lr in enumerate(engine.learners):
             try:
                 parts.append(ray.get(lr.lifetimes.remote()))
-            except ray.exceptions.RayActorError:
+            except lost_errors():
                 engine.faults.dead.add(i)
         if not engine.faults.dead:
             return parts
 
 
 def restore_buffer(engine) -> None:
-    """Recreate the buffer actor from the last snapshot's buffer and cache, with the
-    in-flight record of the rows the learners hold now."""
+    """Recreate the buffer actor from the last checkpoint's buffer and cache, with the
+    in-flight record of the rows the learners hold now; again if the new one dies too."""
+    while True:
+        try:
+            return _restore_buffer(engine)
+        except lost_errors():  # the new actor went too (e.g. placed on a node not yet declared dead)
+            pass
+
+
+def _restore_buffer(engine) -> None:
     import ray
 
     try:
         ray.kill(engine.buffer)
     except Exception:
         pass
-    engine.buffer = engine.new_buffer()
+    engine.buffer = engine.new_buffer(placement.replacement_share(1, engine.cpu_share))
     engine.pending = [(who, ref) for who, ref in engine.pending if who >= 0]  # the dead actor's calls
     engine.faults.buffer_restores += 1
+    engine.faults.buffer_restored_from = engine.saved_step
     engine.flush_restarts()
     wait(engine)
     size = engine.trainer.cfg.num_lifetimes
@@ -151,7 +184,7 @@ def restore_buffer(engine) -> None:
     for i, lr in enumerate(engine.learners):
         try:
             ids, lv = ray.get(lr.live.remote())
-        except ray.exceptions.RayActorError:  # its rows restart as lost rows
+        except lost_errors():  # its rows restart as lost rows
             engine.faults.dead.add(i)
             continue
         rows = engine.rows_of(i)

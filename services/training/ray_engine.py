@@ -28,7 +28,7 @@ from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
 from groove_core.phases import sum_gradients
 from services.config.job import TrainJobConfig
-from services.training import faults
+from services.training import faults, placement
 from services.training.engine import StepClock
 
 
@@ -43,8 +43,7 @@ class RayEngine:
         self.job = job
         self.trainer: MetaTrainer = trainer_for(job.global_core())
         n, self.per_learner = job.num_learners, job.per_learner
-        cpus = float(ray.cluster_resources().get("CPU", 1.0))
-        self.cpu_share = min(1.0, cpus / (n + 1 + job.num_scorers))  # learners, buffer, scorers fit anywhere
+        self.cpu_share = placement.run_share(n + 1 + job.num_scorers)  # learners, buffer, scorers all fit
         self._learner_cls = actors.learner_actor(use_gpu, self.cpu_share)
         self._buffer_cls = actors.level_buffer_actor(self.cpu_share)
         self.learners = [self.new_learner(i) for i in range(n)]
@@ -64,11 +63,13 @@ class RayEngine:
 
         return ray.get([a.devices.remote() for a in self.learners])
 
-    def new_learner(self, i: int):
-        return self._learner_cls.remote(self.job.global_core(), i * self.per_learner, self.per_learner)
+    def new_learner(self, i: int, cpus: float | None = None):
+        cls = self._learner_cls if cpus is None else self._learner_cls.options(num_cpus=cpus)
+        return cls.remote(self.job.global_core(), i * self.per_learner, self.per_learner)
 
-    def new_buffer(self):
-        return self._buffer_cls.remote(self.job.global_core(), self.scorers, self.cpu_share)
+    def new_buffer(self, cpus: float | None = None):
+        cls = self._buffer_cls if cpus is None else self._buffer_cls.options(num_cpus=cpus)
+        return cls.remote(self.job.global_core(), self.scorers, self.cpu_share)
 
     def rows_of(self, i: int) -> np.ndarray:
         return np.arange(i * self.per_learner, (i + 1) * self.per_learner, dtype=np.int32)
@@ -87,6 +88,7 @@ class RayEngine:
         ray.get([lr.set_lifetimes.remote(jax.tree.map(lambda a, i=i: a[self.rows_of(i)], host))
                  for i, lr in enumerate(self.learners)] + [self.buffer.set_state.remote(s.buffer, s.cache)])
         self.saved = ray.put(jax.device_get((s.buffer, s.cache)))  # what a dead buffer is restored from
+        self.saved_step = int(s.step)
         self.buffer_stats = ray.get(self.buffer.stats.remote())
         self.consistent = True
 
@@ -117,7 +119,7 @@ class RayEngine:
 
         parts = faults.gather_lifetimes(self)
         buffer, cache = faults.call_buffer(self, "get_state")
-        self.saved = ray.put((buffer, cache))
+        self.saved, self.saved_step = ray.put((buffer, cache)), int(self.step_n)
         return jax.device_put(MetaTrainState(
             eta=self.eta, opt_state=self.opt_state,
             lifetimes=jax.tree.map(lambda *rows: np.concatenate(rows), *parts),
@@ -159,7 +161,7 @@ class RayEngine:
         for i, (summary, _) in enumerate(calls):
             try:
                 summaries[i] = ray.get(summary)
-            except ray.exceptions.RayActorError:
+            except faults.lost_errors():
                 self.faults.dead.add(i)
         clock.tick("gather")
         eta, opt_state, finite, out = self._apply_gradients([summaries[i] for i in sorted(summaries)])
@@ -183,7 +185,7 @@ class RayEngine:
         self.skipped = self.skipped + (1 - finite.astype(jnp.int32))
         self.ended_total = self.ended_total + evaluated
         out["meta/skipped_total"] = int(self.skipped)
-        out.update(self.faults.metrics(int(lost.size)))
+        out.update(self.faults.metrics(int(lost.size), len(summaries)))
         clock.tick("metrics")
         jit = [s["seconds"] for s in summaries.values()]
         self.timings = dict(clock.phases, step=clock.total, learner_max=max(jit, default=0.0),

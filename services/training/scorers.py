@@ -35,6 +35,7 @@ from groove_core.curriculum.curriculum import Curriculum
 from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.phases import take
 from services.runtime.cluster import actor_env
+from services.training import placement
 
 # Scorers run at this niceness: their work has many meta-steps of slack (a level's
 # score is needed only when its lifetime ends), while the learners, the buffer and the
@@ -53,6 +54,9 @@ class Scorer:
             os.nice(niceness)
         self.curriculum = trainer_for(cfg).curriculum
 
+    def __repr__(self) -> str:
+        return "Scorer"
+
     def ready(self) -> bool:
         return True
 
@@ -66,10 +70,11 @@ class Scorer:
 
 
 def start_scorer(cfg: MetaTrainConfig, cpus: float):
-    """A `Scorer` actor with ``cpus`` CPUs, at `SCORER_NICENESS`."""
+    """A `Scorer` actor with ``cpus`` CPUs, at `SCORER_NICENESS`, spread over the nodes."""
     import ray
 
-    cls = ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(Scorer)
+    cls = ray.remote(num_cpus=cpus, max_restarts=0, scheduling_strategy=placement.SPREAD,
+                     runtime_env={"env_vars": actor_env()})(Scorer)
     return cls.remote(cfg, SCORER_NICENESS)
 
 
@@ -123,7 +128,8 @@ class RayPool:
                     ray.kill(self.scorers[i])
                 except Exception:  # already gone
                     pass
-                self.scorers[i] = start_scorer(self.cfg, self.cpus)
+                # Sized from what is free now: its node may be gone with its CPUs.
+                self.scorers[i] = start_scorer(self.cfg, placement.replacement_share(1, self.cpus))
                 self.replaced += 1
                 ref = self.scorers[i].score.remote(*job)
 

@@ -1,0 +1,71 @@
+"""Where a run's actors go, and how much CPU each one asks Ray for.
+
+* Learners and scorers are placed with Ray's ``SPREAD`` strategy: over the nodes that
+  have room, never pinned to one, so a replacement for one that died can land on any node
+  that is left. The buffer keeps Ray's default policy, which prefers the driver's node
+  while it has room: then it shares the driver's fate and no other node's.
+* Fractional CPUs are what let N learners, the buffer and M scorers fit on a few cores.
+  They are a reservation, not a limit: an actor computes on whatever cores the OS gives
+  it. The run's share is the largest (at most 1) that fits every actor onto the CPUs of
+  the nodes alive at the start, node by node (an actor's share must fit on one node),
+  with the largest node left out when there are several: then the loss of any one node
+  leaves room for all its actors' replacements at the same share. A replacement's share
+  is computed from the cluster that is left: the largest, at most the run's share, that
+  fits the replacements into the CPUs free now, node by node. When nothing is free it is
+  0: the replacement shares cores it did not reserve rather than wait for a node that may
+  never come.
+"""
+
+from __future__ import annotations
+
+SPREAD = "SPREAD"
+UNITS = 10_000  # Ray keeps resource amounts as integer multiples of 1/10000
+
+
+def fit_share(capacities, count: int, cap: float = 1.0) -> float:
+    """The largest share ≤ ``cap``, a multiple of 1/10000, such that ``count`` actors of
+    that many CPUs fit onto nodes with ``capacities`` CPUs (node by node); 0.0 when not
+    even 1/10000 each fits."""
+    if count <= 0:
+        return float(cap)
+    nodes = [int(c * UNITS + 1e-6) for c in capacities if c > 0]  # in units, floored
+
+    def fits(s: int) -> bool:
+        return sum(c // s for c in nodes) >= count
+
+    lo, hi = 0, int(cap * UNITS + 1e-6)  # fits(lo) holds (lo = 0 means "none"), search up to hi
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if fits(mid):
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo / UNITS
+
+
+def node_cpus(free: bool = False) -> list[float]:
+    """CPUs of each alive node of the connected cluster: its total, or what is free now."""
+    import ray
+
+    alive = {n["NodeID"]: float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n["Alive"]}
+    if not free:
+        return list(alive.values())
+    # A DeveloperAPI: the public ray.available_resources() sums over nodes, and a share
+    # has to fit on one. A node that died but is not yet declared dead still counts.
+    from ray._private.state import available_resources_per_node
+
+    per_node = available_resources_per_node()
+    return [float(per_node.get(node, {}).get("CPU", 0.0)) for node in alive]
+
+
+def run_share(count: int, capacities=None) -> float:
+    """The CPU share of each of a run's ``count`` actors, at most 1: what fits on the
+    nodes (``capacities``: the connected cluster's) without the largest one, or, on one
+    node (or where that leaves nothing), on all of them."""
+    nodes = sorted(c for c in (node_cpus() if capacities is None else capacities) if c > 0)
+    return (len(nodes) > 1 and fit_share(nodes[:-1], count)) or fit_share(nodes, count)
+
+
+def replacement_share(count: int, cap: float) -> float:
+    """The CPU share of each of ``count`` replacements, from what is free now, at most ``cap``."""
+    return fit_share(node_cpus(free=True), count, cap)

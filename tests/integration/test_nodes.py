@@ -1,0 +1,232 @@
+"""Lost nodes: `groove train` on a real multi-node Ray cluster on this machine, and a worker
+node removed mid-run as a crash would remove it (every process of it SIGKILLed).
+
+The cluster (`tests/ray_nodes.py`, token authentication on): a head with no CPUs for
+actors, as on a cluster whose head runs only drivers, so that every actor — the buffer
+too — sits on a worker node; and two worker nodes of 2 CPUs. `groove train` runs in a
+subprocess (the session's own cluster is attached in-process): the `smoke` preset, 2
+learners × 2 lifetimes, 2 scorers, 12 meta-steps, a checkpoint every 3. The actors ask
+for 0.4 CPUs each (`placement.run_share`: all five fit on either node alone).
+
+Each test prints its recovery figures, one JSON line each (``pytest -s``), and appends
+them to the file that ``$GROOVE_FIGURES`` names, if set (`docs/results/node_loss.jsonl`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import jax
+import pytest
+
+from ray_nodes import RayNodes
+
+REPO = Path(__file__).resolve().parents[2]
+LEARNERS, PER_LEARNER, SCORERS, STEPS, EVERY = 2, 2, 2, 12, 3
+SHARE = 0.4  # placement.run_share(5, [2, 2])
+KILL_AFTER = 4  # meta-steps logged before the node goes
+
+
+@pytest.fixture(scope="module")
+def nodes():
+    root = Path(tempfile.mkdtemp(prefix="groove-nodes-", dir="/tmp"))  # short: Ray's socket paths
+    cluster = RayNodes(root, {"node_a": 2, "node_b": 2}, head_cpus=0)
+    try:
+        yield cluster.start()
+    finally:
+        cluster.stop()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+class Train:
+    """`groove train` joined to ``nodes``, in a subprocess, its output collected."""
+
+    def __init__(self, nodes: RayNodes, tmp: Path):
+        from services.runtime import paths
+
+        self.uri = paths.sqlite_uri(tmp / "mlflow.db")
+        cmd = [str(Path(sys.executable).parent / "groove"), "train", "--preset", "smoke", "--address", nodes.address,
+               "--tracking-uri", self.uri, "--checkpoint-dir", str(tmp / "ckpt"), "--num-learners", str(LEARNERS),
+               "--max-steps", str(STEPS), "--checkpoint-every", str(EVERY), "-o", f"lifetimes_per_learner={PER_LEARNER}",
+               "-o", f"num_scorers={SCORERS}", "-o", "top_levels=0"]
+        env = nodes.env(GROOVE_HOME=str(tmp / "home"), JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+                        PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+        self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[tuple[float, str]] = []  # (time.time(), line)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append((time.time(), line))
+
+    @property
+    def output(self) -> str:
+        return "".join(line for _, line in self.lines)
+
+    def run_id(self) -> str:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            m = re.search(r"MLflow run ([0-9a-f]{32})", self.output)
+            if m:
+                return m.group(1)
+            assert self.proc.poll() is None, self.output[-3000:]
+            time.sleep(0.2)
+        raise AssertionError(self.output[-3000:])
+
+    def wait_step(self, step: int) -> None:
+        from mlflow import MlflowClient
+
+        run_id = self.run_id()  # the store exists once the run does: no second process creating it
+        client = MlflowClient(self.uri)
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline:
+            if max((m.step for m in client.get_metric_history(run_id, "meta/loss")), default=0) >= step:
+                return
+            assert self.proc.poll() is None, self.output[-3000:]
+            time.sleep(0.2)
+        raise AssertionError(f"no meta-step {step} logged: {self.output[-3000:]}")
+
+    def finish(self) -> dict:
+        """Waits for the run; returns ``{metric key: {step: (value, timestamp s)}}``."""
+        from mlflow import MlflowClient
+
+        try:
+            code = self.proc.wait(timeout=400)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+        self._reader.join(timeout=10)
+        assert code == 0 and f"finished {STEPS} meta-steps" in self.output, self.output[-4000:]
+        assert "Traceback" not in self.output, self.output[-4000:]
+        client = MlflowClient(self.uri)
+        run = client.get_run(self.run_id())
+        assert run.info.status == "FINISHED"
+        series = {}
+        for key in run.data.metrics:
+            history = client.get_metric_history(run.info.run_id, key)
+            series[key] = {m.step: (m.value, m.timestamp / 1000) for m in history}
+            if key.startswith(("meta/", "fault/")):
+                assert len(series[key]) == len(history), key  # one point per step
+        assert sorted(series["meta/loss"]) == list(range(1, STEPS + 1))  # every meta-step, once
+        return series
+
+
+def alive(actors: list[dict]) -> list[dict]:
+    return [a for a in actors if a["state"] == "ALIVE"]
+
+
+def first_step(series: dict, key: str, pred) -> int:
+    return min(s for s, (v, _) in series[key].items() if pred(v))
+
+
+def whole_again(series: dict, fault: int) -> int:
+    """The first step from ``fault`` on in which every learner answered."""
+    return min(s for s, (v, _) in series["fault/learners_answered"].items() if s >= fault and v == LEARNERS)
+
+
+def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int, recovered: int, **extra) -> dict:
+    """Steps and seconds from the kill until the run is whole again (the end of step
+    ``recovered``), and the seconds that cost beyond the run's own pace. Times are those
+    of the steps' rows in MLflow (logged as each step ends), so they include what runs
+    between steps (a checkpoint's snapshot, which may be where the loss was found)."""
+    ts = {s: t for s, (_, t) in series["meta/loss"].items()}
+    kill_step = max((s for s, t in ts.items() if t <= killed_at), default=0)
+    affected = range(kill_step + 1, recovered + 1)
+    # The run's own pace: the gaps between steps the loss did not touch, less the first
+    # two (they compile).
+    normal = statistics.median(ts[s] - ts[s - 1] for s in ts if s > 2 and s not in affected)
+    figures = {
+        "steps_to_recover": recovered - kill_step,
+        "seconds_to_recover": ts[recovered] - killed_at,
+        "seconds_lost": ts[recovered] - ts[kill_step] - normal * len(affected),
+        "fault_step_s": series["time/step_s"][fault_step][0],
+        "normal_step_s": normal,
+        **extra,
+    }
+    config = {"test": name, "kill_after_step": kill_step, "fault_found_at_step": fault_step,
+              "recovered_at_step": recovered, "learners": LEARNERS, "lifetimes_per_learner": PER_LEARNER,
+              "scorers": SCORERS, "nodes": "head 0 CPU + 2 workers x 2 CPU", "preset": "smoke"}
+    machine = f"{platform.machine()} cpus={os.cpu_count()} load1={os.getloadavg()[0]:.1f} jax={jax.__version__}"
+    lines = [json.dumps({"figure": f"node_loss_{k}", "value": v, "config": config, "machine": machine})
+             for k, v in figures.items()]
+    print("\n" + "\n".join(lines))
+    if os.environ.get("GROOVE_FIGURES"):
+        with open(os.environ["GROOVE_FIGURES"], "a") as f:
+            f.write("\n".join(lines) + "\n")
+    return figures
+
+
+def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(nodes, tmp_path):
+    run = Train(nodes, tmp_path)
+    run.wait_step(KILL_AFTER)
+    placed = alive(nodes.actors())
+    assert {a["cpus"] for a in placed} == {SHARE}
+    learners = [a for a in placed if a["class"] == "LearnerWorker"]
+    assert len(learners) == LEARNERS and len({a["node"] for a in learners}) == LEARNERS  # spread: one per node
+    (buffer_node,) = {a["node"] for a in placed if a["class"] == "LevelBufferWorker"}
+    victim = next(a["node"] for a in learners if a["node"] != buffer_node)
+    lost = [a for a in placed if a["node"] == victim]
+    lost_learners = sorted(a["repr"] for a in lost if a["class"] == "LearnerWorker")
+    lost_scorers = [a for a in lost if a["class"] == "Scorer"]
+    killed_at = nodes.kill(victim)
+    series = run.finish()
+
+    # All its learners went at once, in the step in flight: their rows lost, the survivor's
+    # gradient applied alone, then every row running again on the next step.
+    fault = first_step(series, "fault/learners_replaced", lambda v: v > 0)
+    assert series["fault/learners_replaced"][fault][0] == len(lost_learners)
+    assert series["fault/lost_lifetimes"][fault][0] == PER_LEARNER * len(lost_learners)
+    assert series["fault/learners_answered"][fault][0] == LEARNERS - len(lost_learners)
+    assert series["meta/skipped"][fault][0] == 0
+    recovered = whole_again(series, fault)
+    assert series["fault/learners_answered"][STEPS][0] == LEARNERS
+    # Its scorers went too; each was replaced when a job of it was next needed.
+    assert series["scorer/replaced"][STEPS][0] >= len(lost_scorers)
+
+    # The lost rows restarted on new actors on the node that is left, which had room for
+    # them at the run's share.
+    new = [a for a in nodes.actors() if a["start_ms"] > killed_at * 1000 and a["pid"]]
+    assert sorted(a["repr"] for a in new if a["class"] == "LearnerWorker")[: len(lost_learners)] == lost_learners
+    assert new and all(a["node"] != victim and a["cpus"] == SHARE for a in new)
+    recovery_figures("worker node lost", series, killed_at, fault, recovered,
+                     learners_lost=len(lost_learners), scorers_lost=len(lost_scorers),
+                     lifetimes_lost=sum(v for v, _ in series["fault/lost_lifetimes"].values()))
+
+
+def test_lost_buffer_node_restores_the_buffer_from_the_last_checkpoint(nodes, tmp_path):
+    for name in ("node_c", "node_d"):  # a machine joins for each one an earlier test took
+        if len(nodes.alive_workers()) < 2:
+            nodes.add(name, 2)
+    run = Train(nodes, tmp_path)
+    run.wait_step(KILL_AFTER)
+    placed = alive(nodes.actors())
+    (victim,) = {a["node"] for a in placed if a["class"] == "LevelBufferWorker"}
+    assert victim != "head"
+    lost_learners = [a for a in placed if a["node"] == victim and a["class"] == "LearnerWorker"]
+    killed_at = nodes.kill(victim)
+    series = run.finish()
+
+    fault = first_step(series, "fault/buffer_restores", lambda v: v > 0)
+    restored_from = series["fault/buffer_restored_from"][fault][0]
+    # The last checkpoint before the fault was found (or, found while writing one, the one before).
+    assert restored_from % EVERY == 0 and fault - 1 - EVERY <= restored_from <= fault - 1
+    assert series["fault/learners_replaced"][STEPS][0] >= len(lost_learners)
+    assert series["fault/learners_answered"][STEPS][0] == LEARNERS
+    new = [a for a in nodes.actors() if a["start_ms"] > killed_at * 1000 and a["pid"]]
+    assert any(a["class"] == "LevelBufferWorker" for a in new)
+    assert all(a["node"] != victim and a["cpus"] == SHARE for a in new)
+    recovered = whole_again(series, fault)
+    recovery_figures("buffer node lost", series, killed_at, fault, recovered,
+                     buffer_steps_rolled_back=fault - 1 - restored_from, learners_lost=len(lost_learners))
