@@ -39,12 +39,14 @@ class FaultLog:
     learners_replaced: int = 0
     buffer_restores: int = 0
     buffer_restored_from: int = -1  # the checkpoint step of the last restore (-1: none)
+    lost_between: int = 0  # rows lost between steps (found by a snapshot), not yet reported
 
     def metrics(self, lost_rows: int, answered: int) -> dict:
+        lost_rows, self.lost_between = lost_rows + self.lost_between, 0
         out = {
             "fault/learners_replaced": self.learners_replaced,
             "fault/buffer_restores": self.buffer_restores,
-            "fault/lost_lifetimes": lost_rows,
+            "fault/lost_lifetimes": lost_rows,  # this step's, and those lost since the last
             "fault/learners_answered": answered,  # learners whose gradient this step averaged
         }
         if self.buffer_restored_from >= 0:
@@ -82,11 +84,11 @@ def call_buffer(engine, method: str, *args):
     """A call on the buffer actor; if it has died, recreate it and call again."""
     import ray
 
-    try:
-        return ray.get(getattr(engine.buffer, method).remote(*args))
-    except lost_errors():
-        restore_buffer(engine)
-        return ray.get(getattr(engine.buffer, method).remote(*args))
+    while True:
+        try:
+            return ray.get(getattr(engine.buffer, method).remote(*args))
+        except lost_errors():
+            restore_buffer(engine)
 
 
 def curriculum_call(engine, key, antagonist_key, lost_rows, ended_refs):
@@ -133,6 +135,7 @@ def recover_learners(engine) -> None:
     restarts, report = curriculum_call(engine, k_curriculum, k_antagonist, lost, [])
     engine.next_id = max(engine.next_id, report["next_id"])
     replace_learners(engine, dead, restarts)
+    engine.faults.lost_between += int(lost.size)
 
 
 def gather_lifetimes(engine) -> list:

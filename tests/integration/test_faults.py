@@ -179,8 +179,9 @@ def test_learner_found_dead_at_a_snapshot_restarts_fresh(engine):
     assert engine.learners_replaced == replaced + 1
     assert np.array_equal(np.asarray(state.lifetimes.age)[2:4], [0, 0])
     assert (np.asarray(antagonist_cache.lookup(state.cache, state.lifetimes.level_ids)[1]) > 0).all()
-    m = engine.step()
-    assert m["fault/lost_lifetimes"] == 0
+    m = engine.step()  # reports the rows lost between steps, once
+    assert m["fault/lost_lifetimes"] == 2 and m["fault/learners_answered"] == 2
+    assert engine.step()["fault/lost_lifetimes"] == 0
 
 
 def test_non_finite_meta_gradient_is_skipped_and_counted(engine):
