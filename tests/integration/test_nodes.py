@@ -132,8 +132,10 @@ def first_step(series: dict, key: str, pred) -> int:
 
 
 def whole_again(series: dict, fault: int) -> int:
-    """The first step from ``fault`` on in which every learner answered."""
-    return min(s for s, (v, _) in series["fault/learners_answered"].items() if s >= fault and v == LEARNERS)
+    """The step from which on (``fault`` at the earliest) every learner answered: a learner
+    of the lost node may answer once more, if the node went after its reply."""
+    short = [s for s, (v, _) in series["fault/learners_answered"].items() if v < LEARNERS]
+    return max([fault] + [s + 1 for s in short])
 
 
 def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int, recovered: int, **extra) -> dict:
@@ -183,12 +185,16 @@ def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(n
     killed_at = nodes.kill(victim)
     series = run.finish()
 
-    # All its learners went at once, in the step in flight: their rows lost, the survivor's
-    # gradient applied alone, then every row running again on the next step.
+    # All its learners went at once, their rows lost and restarted fresh on replacements.
+    # Found in a step, that step applied the survivor's gradient alone and the next had
+    # every learner again; found by a checkpoint's snapshot, between steps, the
+    # replacements were running by the next step, which reports the rows.
     fault = first_step(series, "fault/learners_replaced", lambda v: v > 0)
     assert series["fault/learners_replaced"][fault][0] == len(lost_learners)
     assert series["fault/lost_lifetimes"][fault][0] == PER_LEARNER * len(lost_learners)
-    assert series["fault/learners_answered"][fault][0] == LEARNERS - len(lost_learners)
+    answered = series["fault/learners_answered"][fault][0]
+    in_step = answered == LEARNERS - len(lost_learners)
+    assert in_step or (answered == LEARNERS and (fault - 1) % EVERY == 0)
     assert series["meta/skipped"][fault][0] == 0
     recovered = whole_again(series, fault)
     assert series["fault/learners_answered"][STEPS][0] == LEARNERS
@@ -198,7 +204,7 @@ def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(n
     # The lost rows restarted on new actors on the node that is left, which had room for
     # them at the run's share.
     new = [a for a in nodes.actors() if a["start_ms"] > killed_at * 1000 and a["pid"]]
-    assert sorted(a["repr"] for a in new if a["class"] == "LearnerWorker")[: len(lost_learners)] == lost_learners
+    assert set(lost_learners) <= {a["repr"] for a in new if a["class"] == "LearnerWorker"}  # the same rows
     assert new and all(a["node"] != victim and a["cpus"] == SHARE for a in new)
     recovery_figures("worker node lost", series, killed_at, fault, recovered,
                      learners_lost=len(lost_learners), scorers_lost=len(lost_scorers),
@@ -223,10 +229,13 @@ def test_lost_buffer_node_restores_the_buffer_from_the_last_checkpoint(nodes, tm
     # The last checkpoint before the fault was found (or, found while writing one, the one before).
     assert restored_from % EVERY == 0 and fault - 1 - EVERY <= restored_from <= fault - 1
     assert series["fault/learners_replaced"][STEPS][0] >= len(lost_learners)
+    lifetimes_lost = sum(v for v, _ in series["fault/lost_lifetimes"].values())
+    assert lifetimes_lost >= PER_LEARNER * len(lost_learners)
     assert series["fault/learners_answered"][STEPS][0] == LEARNERS
     new = [a for a in nodes.actors() if a["start_ms"] > killed_at * 1000 and a["pid"]]
     assert any(a["class"] == "LevelBufferWorker" for a in new)
     assert all(a["node"] != victim and a["cpus"] == SHARE for a in new)
     recovered = whole_again(series, fault)
     recovery_figures("buffer node lost", series, killed_at, fault, recovered,
-                     buffer_steps_rolled_back=fault - 1 - restored_from, learners_lost=len(lost_learners))
+                     buffer_steps_rolled_back=fault - 1 - restored_from, learners_lost=len(lost_learners),
+                     lifetimes_lost=lifetimes_lost)
