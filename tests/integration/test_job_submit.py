@@ -15,9 +15,7 @@ import re
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 import urllib.error
@@ -27,22 +25,9 @@ from pathlib import Path
 import jax
 import pytest
 
+from loopback_head import BIN, clean_env, free_port  # tests/: the private head's helpers
+
 REPO = Path(__file__).resolve().parents[2]
-BIN = Path(sys.executable).parent  # the venv whose `ray` and `groove` the cluster runs
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def clean_env(**extra) -> dict:
-    """This environment without any Ray auth or address settings, plus ``extra``."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_AUTH", "RAY_ADDRESS"))}
-    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
-    env.update(extra)
-    return env
 
 
 @pytest.fixture(scope="module")
