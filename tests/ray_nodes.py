@@ -92,6 +92,12 @@ class RayNodes:
         names = {v: k for k, v in self.node_ids.items()}
         return [dict(a, node=names.get(a["node"], a["node"])) for a in self._ask(op="actors")["actors"]]
 
+    def listening(self) -> list[str]:
+        """The local addresses of the TCP sockets the cluster's processes listen on."""
+        pids = {f"pid={p}," for p in _descendants([self.proc.pid])}
+        out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, check=True).stdout
+        return [line.split()[3] for line in out.splitlines() if any(p in line for p in pids)]
+
     def alive_workers(self) -> list[str]:
         return [n for n in self._ask(op="nodes")["nodes"] if n != "head"]
 

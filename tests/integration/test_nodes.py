@@ -6,7 +6,8 @@ actors, as on a cluster whose head runs only drivers, so that every actor — th
 too — sits on a worker node; and two worker nodes of 2 CPUs. `groove train` runs in a
 subprocess (the session's own cluster is attached in-process): the `smoke` preset, 2
 learners × 2 lifetimes, 2 scorers, 12 meta-steps, a checkpoint every 3. The actors ask
-for 0.4 CPUs each (`placement.run_share`: all five fit on either node alone).
+for 0.4 CPUs each (`placement.run_share`: all five fit on either node alone). Every
+socket the cluster listens on is on 127.0.0.1 (checked).
 
 Each test prints its recovery figures, one JSON line each (``pytest -s``), and appends
 them to the file that ``$GROOVE_FIGURES`` names, if set (`docs/results/node_loss.jsonl`).
@@ -168,6 +169,12 @@ def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int,
         with open(os.environ["GROOVE_FIGURES"], "a") as f:
             f.write("\n".join(lines) + "\n")
     return figures
+
+
+@pytest.mark.skipif(shutil.which("ss") is None, reason="needs ss (iproute2) to list listening sockets")
+def test_every_node_listens_on_loopback_only(nodes):
+    addresses = nodes.listening()
+    assert addresses and all(a.rsplit(":", 1)[0] in ("127.0.0.1", "[::ffff:127.0.0.1]") for a in addresses), addresses
 
 
 def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(nodes, tmp_path):
