@@ -79,7 +79,7 @@ def table_env(preset: str, table: str):
         return GridWorld(), None
     if preset not in TABLE_PRESET:
         raise SystemExit(f"--table preset: {preset!r} has no groove preset (choose from {', '.join(TABLE_PRESET)})")
-    from services import config  # the preset's level distribution (yaml only: no Ray or MLflow)
+    from services.config import job as config  # the preset's level distribution (yaml only: no Ray or MLflow)
 
     dist = config.resolve(TABLE_PRESET[preset]).levels
     return gridworld_for(dist), dist

@@ -60,7 +60,9 @@ def train(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     d.mkdir(parents=True, exist_ok=True)
     ckpt = d / "ckpt"
     uri = f"sqlite:///{out.resolve() / 'mlflow.db'}"
-    overrides = [f"seed={seed}", f"curriculum.score={SCORES[arm]}", "experiment=groove-vs-lpg", *plan["validation"]]
+    # log_every=1: the collapse rule reads every step's meta-gradient norm (a window's mean would hide a spike).
+    overrides = [f"seed={seed}", f"curriculum.score={SCORES[arm]}", "experiment=groove-vs-lpg", "log_every=1",
+                 *plan["validation"]]
     if any(ckpt.glob("*/meta")):
         argv = ["train", "--resume", str(ckpt), "--tracking-uri", uri]
     else:
@@ -126,14 +128,15 @@ def requests(job, plan: dict) -> dict:
 
 def evaluate(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     from services import metatest
-    from services.baseline_cache import BaselineCache
+    from services.metatest.baseline_cache import BaselineCache
 
     d = run_dir(out, arm, seed)
     todo = [s for s in ("heldout", "handcrafted", "mazes", "minatar") if not (d / f"{s}.json").exists()]
     if not todo:
         return
     source = metatest.load_checkpoint(d / "ckpt", "best")
-    from services import checkpoints, config
+    from services.config import job as config
+    from services import checkpoints
 
     job = config.from_dict(checkpoints.Checkpointer(d / "ckpt").latest_meta()["config"])
     reqs = requests(job, plan)
@@ -203,7 +206,7 @@ def summarise(out: pathlib.Path, arms: dict[str, int]) -> dict:
 
 
 def figures(report: dict, out: pathlib.Path) -> list[pathlib.Path]:
-    from services import figures as fig_style
+    from services.metatest import figures as fig_style
 
     plt = fig_style.pyplot()
     label, color = fig_style.label, fig_style.color
