@@ -21,6 +21,7 @@ from groove_core.rollout import collect, reset_envs
 from groove_core.rules.a2c import A2C
 from groove_core.rules.optim import HeadOptimizer, param_groups
 
+from bandit import bandit_return
 from tiny_levels import corner_level
 
 TAB = GridWorld("tabular")
@@ -97,32 +98,6 @@ def test_critic_loss_is_the_plain_mse_to_the_lambda_returns(tabular_setup):
     _, targets = gae(rollout.rewards, out.value, rollout.dones, 0.99, 0.95)
     _, metrics = A2C().loss(params, agent, rollout)
     assert float(metrics["value_loss"]) == pytest.approx(float(jnp.mean(jnp.square(targets - out.value[:-1]))), rel=1e-6)
-
-
-def bandit_rollout(agent, params, key, num_envs=64):
-    """A one-state bandit over the agent's 5 actions (action 1 pays 1, the rest 0), one
-    step per episode."""
-    from groove_core.rollout import Rollout
-
-    obs = jnp.zeros((2, num_envs), jnp.int32)
-    logits = agent.apply(params, obs[0]).logits
-    actions = jax.random.categorical(key, logits)[None]
-    rewards = (actions == 1).astype(jnp.float32)
-    from groove_core.agents.distributions import log_prob
-
-    return Rollout(obs=obs, actions=actions, rewards=rewards, dones=jnp.ones_like(rewards, bool),
-                   log_probs=log_prob(logits, actions[0])[None], episode_returns=rewards)
-
-
-def bandit_return(rule, updates=10):
-    """P(action 1) of a tabular agent after ``updates`` A2C/PPO updates on the bandit."""
-    agent = make_agent("tabular", TAB)
-    params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
-    opt_state = rule.init(params)
-    for i in range(updates):
-        rollout = bandit_rollout(agent, params, jax.random.PRNGKey(i))
-        params, opt_state, _ = rule.update(jax.random.PRNGKey(100 + i), agent, params, opt_state, rollout)
-    return float(jax.nn.softmax(agent.apply(params, jnp.zeros((1,), jnp.int32)).logits)[0, 1])
 
 
 def test_a2c_update_raises_the_return_of_a_bandit():

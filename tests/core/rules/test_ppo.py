@@ -99,7 +99,7 @@ def test_ppo_learns_sparse():
 
 def test_ppo_update_raises_the_return_of_a_bandit():
     """Fails if the update's sign is flipped (the same bandit as A2C's test)."""
-    from test_a2c import bandit_return
+    from bandit import bandit_return
 
     assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=0.3, value_lr=0.3))) > 0.8
     assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=-0.3, value_lr=0.3))) < 0.1
