@@ -31,7 +31,7 @@ Figures, per N:
                                   (more scorers, or cores for them, remove it)
   scaling_outside_learners_fraction  the two together: Σ (step − slowest learner) ÷ Σ step
   scaling_phase_seconds           mean seconds per step of each coordinator phase
-                                  (config.phase names it; see `ray_engine.RayEngine._step`)
+                                  (config.phase names it; see `ray_engine.RayEngine.step`)
 The learners time their own jitted work (``block_until_ready`` around the restarts of their
 rows, the meta-gradient and the evaluation of the rows that end)
 and return it with their gradient.

@@ -62,6 +62,35 @@ def lost_errors() -> tuple:
     return ray.exceptions.RayActorError, ray.exceptions.ObjectLostError
 
 
+def kill(actor) -> None:
+    import ray
+
+    try:
+        ray.kill(actor)
+    except Exception:  # already gone
+        pass
+
+
+def answers(engine, refs: list) -> dict:
+    """``{learner index: its answer}`` for the learners that answered; the others are noted dead."""
+    import ray
+
+    got = {}
+    for i, ref in enumerate(refs):
+        try:
+            got[i] = ray.get(ref)
+        except lost_errors():
+            engine.faults.dead.add(i)
+    return got
+
+
+def dead_rows(engine) -> tuple[list[int], np.ndarray]:
+    """The learners noted dead, and the global rows they held (lost rows)."""
+    dead = sorted(engine.faults.dead)
+    rows = [engine.rows_of(i) for i in dead]
+    return dead, np.concatenate(rows) if rows else np.zeros(0, np.int32)
+
+
 def wait(engine) -> None:
     """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
     import ray
@@ -111,14 +140,10 @@ def replace_learners(engine, dead, restarts) -> None:
     """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
     (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
     free now."""
-    import ray
 
     cpus = placement.replacement_share(len(dead), engine.cpu_share)
     for i in dead:
-        try:
-            ray.kill(engine.learners[i])
-        except Exception:  # already gone
-            pass
+        kill(engine.learners[i])
         engine.learners[i] = engine.new_learner(i, cpus)
         engine.pending.append((i, engine.learners[i].start_fresh.remote(restarts)))
         engine.faults.learners_replaced += 1
@@ -128,10 +153,9 @@ def replace_learners(engine, dead, restarts) -> None:
 def recover_learners(engine) -> None:
     """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
     and onto new actors."""
-    dead = sorted(engine.faults.dead)
-    k = jax.random.fold_in(engine.key, 0x5EED0000 + engine.faults.learners_replaced)
+    dead, lost = dead_rows(engine)
+    k = jax.random.fold_in(engine.held.key, 0x5EED0000 + engine.faults.learners_replaced)
     k_curriculum, k_antagonist = (np.asarray(x) for x in jax.random.split(k))
-    lost = np.concatenate([engine.rows_of(i) for i in dead])
     restarts, report = curriculum_call(engine, k_curriculum, k_antagonist, lost, [])
     engine.next_id = max(engine.next_id, report["next_id"])
     replace_learners(engine, dead, restarts)
@@ -171,10 +195,7 @@ def restore_buffer(engine) -> None:
 def _restore_buffer(engine) -> None:
     import ray
 
-    try:
-        ray.kill(engine.buffer)
-    except Exception:
-        pass
+    kill(engine.buffer)
     engine.buffer = engine.new_buffer(placement.replacement_share(1, engine.cpu_share))
     engine.pending = [(who, ref) for who, ref in engine.pending if who >= 0]  # the dead actor's calls
     engine.faults.buffer_restores += 1
@@ -196,6 +217,6 @@ def _restore_buffer(engine) -> None:
             levels = jax.tree.map(lambda a: np.repeat(np.asarray(a)[:1], size, 0), lv)
         for leaf, part in zip(jax.tree.leaves(levels), jax.tree.leaves(lv)):
             leaf[rows] = part
-    k = np.asarray(jax.random.fold_in(engine.key, 0x0B0F0000 + engine.faults.buffer_restores))
+    k = np.asarray(jax.random.fold_in(engine.held.key, 0x0B0F0000 + engine.faults.buffer_restores))
     ray.get(engine.buffer.restore.remote(engine.saved, live_ids, levels, engine.next_id, k))
     engine.buffer_stats = ray.get(engine.buffer.stats.remote())

@@ -24,11 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
-from groove_core.phases import sum_gradients
 from services.config.job import TrainJobConfig
-from services.training import faults, placement
+from services.training import faults, placement, summaries
 from services.training.engine import StepClock
 
 
@@ -79,34 +77,29 @@ class RayEngine:
     def start(self, state: MetaTrainState) -> None:
         import ray
 
-        s = state
-        self.eta, self.opt_state, self.key = s.eta, s.opt_state, s.key
-        self.step_n, self.skipped, self.ended_total = s.step, s.skipped_steps, s.lifetimes_ended
-        host = jax.device_get(s.lifetimes)
+        # What the coordinator holds: η, the optimiser state, the key and the counters.
+        self.held = state.replace(lifetimes=None, buffer=None, cache=None)
+        host = jax.device_get(state.lifetimes)
         self.restarts = None
-        self.next_id = int(s.buffer.next_id)  # above every level id handed out so far
+        self.next_id = int(state.buffer.next_id)  # above every level id handed out so far
         ray.get([lr.set_lifetimes.remote(jax.tree.map(lambda a, i=i: a[self.rows_of(i)], host))
-                 for i, lr in enumerate(self.learners)] + [self.buffer.set_state.remote(s.buffer, s.cache)])
-        self.saved = ray.put(jax.device_get((s.buffer, s.cache)))  # what a dead buffer is restored from
-        self.saved_step = int(s.step)
+                 for i, lr in enumerate(self.learners)] + [self.buffer.set_state.remote(state.buffer, state.cache)])
+        self.saved = ray.put(jax.device_get((state.buffer, state.cache)))  # what a dead buffer is restored from
+        self.saved_step = int(state.step)
         self.buffer_stats = ray.get(self.buffer.stats.remote())
         self.consistent = True
 
     @property
+    def eta(self):
+        return self.held.eta
+
+    @property
     def step_count(self) -> int:
-        return int(self.step_n)
+        return int(self.held.step)
 
     @property
     def skipped_total(self) -> int:
-        return int(self.skipped)
-
-    @property
-    def learners_replaced(self) -> int:
-        return self.faults.learners_replaced
-
-    @property
-    def buffer_restores(self) -> int:
-        return self.faults.buffer_restores
+        return int(self.held.skipped_steps)
 
     def flush_restarts(self) -> None:
         """Apply the restarts waiting for the next meta-step now (a snapshot reads rows)."""
@@ -119,90 +112,55 @@ class RayEngine:
 
         parts = faults.gather_lifetimes(self)
         buffer, cache = faults.call_buffer(self, "get_state")
-        self.saved, self.saved_step = ray.put((buffer, cache)), int(self.step_n)
-        return jax.device_put(MetaTrainState(
-            eta=self.eta, opt_state=self.opt_state,
-            lifetimes=jax.tree.map(lambda *rows: np.concatenate(rows), *parts),
-            buffer=buffer, cache=cache, key=self.key, step=self.step_n,
-            skipped_steps=self.skipped, lifetimes_ended=self.ended_total,
-        ))
+        self.saved, self.saved_step = ray.put((buffer, cache)), self.step_count
+        lifetimes = jax.tree.map(lambda *rows: np.concatenate(rows), *parts)
+        return jax.device_put(self.held.replace(lifetimes=lifetimes, buffer=buffer, cache=cache))
 
     def close(self) -> None:
-        import ray
-
         for a in (*self.learners, self.buffer, *self.scorers):
-            try:
-                ray.kill(a)
-            except Exception:  # already gone
-                pass
+            faults.kill(a)
 
     # -- one meta-step --------------------------------------------------------------------
 
     def step(self) -> dict:
+        import ray
+
         # Learners change their rows during a step: if it fails half way, the remote and
         # local halves disagree and no snapshot may be taken (the last checkpoint stands).
         self.consistent = False
-        out = self._step()
-        self.consistent = True
-        return out
-
-    def _step(self) -> dict:
-        import ray
-
         clock = StepClock()
-        key, k_learn, k_curriculum, k_antagonist = (np.asarray(k) for k in self.trainer.step_keys(self.key))
+        key, k_learn, k_curriculum, k_antagonist = (np.asarray(k) for k in self.trainer.step_keys(self.held.key))
         eta_ref = ray.put(jax.device_get(self.eta))
         calls = [lr.step.options(num_returns=2).remote(eta_ref, k_learn, self.restarts) for lr in self.learners]
         self.restarts = None
         clock.tick("dispatch")
         faults.wait(self)  # a replacement's fresh start, overlapped
         clock.tick("wait_previous")
-        summaries = {}
-        for i, (summary, _) in enumerate(calls):
-            try:
-                summaries[i] = ray.get(summary)
-            except faults.lost_errors():
-                self.faults.dead.add(i)
+        answers = faults.answers(self, [summary for summary, _ in calls])
         clock.tick("gather")
-        eta, opt_state, finite, out = self._apply_gradients([summaries[i] for i in sorted(summaries)])
+        live = [answers[i] for i in sorted(answers)]
+        eta, opt_state, finite, out = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, live)
         clock.tick("apply")
-        dead = sorted(self.faults.dead)
-        lost = np.concatenate([self.rows_of(i) for i in dead]) if dead else np.zeros(0, np.int32)
-        ended = [calls[i][1] for i in sorted(summaries) if summaries[i]["ended"]]
+        dead, lost = faults.dead_rows(self)
+        ended = [calls[i][1] for i in sorted(answers) if answers[i]["ended"]]
         evaluated = 0
         if ended or lost.size:
             self.restarts, report = faults.curriculum_call(self, k_curriculum, k_antagonist, lost, ended)
             faults.replace_learners(self, dead, self.restarts)
-            self.buffer_stats = report["stats"]
-            out.update(report["metrics"])
+            self.buffer_stats, evaluated = report["stats"], report["evaluated"]
             self.next_id = max(self.next_id, report["next_id"])
-            evaluated = report["evaluated"]
+            out.update(report["metrics"])
             clock.tick("curriculum")
-        out.update(self.buffer_stats)
-        out["lifetime/ended"] = evaluated
         # The step commits here, once every part of it has succeeded.
-        self.eta, self.opt_state, self.key, self.step_n = eta, opt_state, key, self.step_n + 1
-        self.skipped = self.skipped + (1 - finite.astype(jnp.int32))
-        self.ended_total = self.ended_total + evaluated
-        out["meta/skipped_total"] = int(self.skipped)
-        out.update(self.faults.metrics(int(lost.size), len(summaries)))
+        h = self.held
+        self.held = h.replace(eta=eta, opt_state=opt_state, key=key, step=h.step + 1,
+                              skipped_steps=h.skipped_steps + (1 - finite.astype(jnp.int32)),
+                              lifetimes_ended=h.lifetimes_ended + evaluated)
+        out.update(self.buffer_stats)
+        out.update(self.faults.metrics(int(lost.size), len(answers)))
+        out.update({"lifetime/ended": evaluated, "meta/skipped_total": self.skipped_total})
         clock.tick("metrics")
-        jit = [s["seconds"] for s in summaries.values()]
-        self.timings = dict(clock.phases, step=clock.total, learner_max=max(jit, default=0.0),
-                            learner_mean=float(np.mean(jit)) if jit else 0.0)
-        out["time/learner_jit_s"] = self.timings["learner_max"]
-        out["time/step_s"] = clock.total
-        out["time/coordinator_overhead"] = 1.0 - self.timings["learner_max"] / max(clock.total, 1e-12)
+        self.timings, time_metrics = summaries.timings(clock, live)
+        out.update(time_metrics)
+        self.consistent = True
         return out
-
-    def _apply_gradients(self, summaries: list[dict]):
-        """``(η, optimiser state, finite, metrics)`` after one optimiser step on the surviving
-        learners' summed gradients (float64, then divided by their count); with no learner
-        left nothing is applied and the step counts as skipped."""
-        if not summaries:
-            return self.eta, self.opt_state, jnp.bool_(False), {"meta/skipped": 1}
-        count = sum(s["count"] for s in summaries)
-        grad = sum_gradients([s["grad"] for s in summaries])
-        eta, opt_state, grad_norm, finite = self._apply(self.eta, self.opt_state, grad, count)
-        metrics = jax.tree.map(lambda *m: np.concatenate(m), *[s["metrics"] for s in summaries])
-        return eta, opt_state, finite, step_metrics.gradient(metrics, grad_norm, finite)

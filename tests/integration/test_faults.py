@@ -79,7 +79,7 @@ def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, 
     for got, want in zip(jax.tree.leaves(engine.eta), jax.tree.leaves(want_eta)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
     # Survivors' own lifetimes ended as usual; the lost ones were not evaluated or counted.
-    assert int(engine.ended_total) == int(before.lifetimes_ended) + int(ending[2:4].sum())
+    assert int(engine.held.lifetimes_ended) == int(before.lifetimes_ended) + int(ending[2:4].sum())
 
     after = engine.snapshot()
     lt = after.lifetimes
@@ -115,13 +115,13 @@ def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
         if live_ids(engine) - live_then:
             break
     assert live_ids(engine) - live_then
-    restores = engine.buffer_restores
+    restores = engine.faults.buffer_restores
     sigkill(engine.buffer)
-    ended = int(engine.ended_total)
+    ended = int(engine.held.lifetimes_ended)
     for _ in range(8):  # lifetimes end and are scored against the restored cache
         m = engine.step()
-    assert engine.buffer_restores == restores + 1 and m["fault/buffer_restores"] == restores + 1
-    assert int(engine.ended_total) > ended
+    assert engine.faults.buffer_restores == restores + 1 and m["fault/buffer_restores"] == restores + 1
+    assert int(engine.held.lifetimes_ended) > ended
 
     state = engine.snapshot()
     ids = np.asarray(state.lifetimes.level_ids)
@@ -173,10 +173,10 @@ def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
 
 
 def test_learner_found_dead_at_a_snapshot_restarts_fresh(engine):
-    replaced = engine.learners_replaced
+    replaced = engine.faults.learners_replaced
     sigkill(engine.learners[1])
     state = engine.snapshot()  # the checkpoint path finds it dead, replaces it, then reads
-    assert engine.learners_replaced == replaced + 1
+    assert engine.faults.learners_replaced == replaced + 1
     assert np.array_equal(np.asarray(state.lifetimes.age)[2:4], [0, 0])
     assert (np.asarray(antagonist_cache.lookup(state.cache, state.lifetimes.level_ids)[1]) > 0).all()
     m = engine.step()  # reports the rows lost between steps, once
@@ -187,11 +187,11 @@ def test_learner_found_dead_at_a_snapshot_restarts_fresh(engine):
 def test_non_finite_meta_gradient_is_skipped_and_counted(engine):
     import ray
 
-    eta, opt, skipped = engine.eta, engine.opt_state, engine.skipped_total
+    eta, opt, skipped = engine.eta, engine.held.opt_state, engine.skipped_total
     ray.get(engine.learners[1].inject_fault.remote("nan_gradient"))
     m = engine.step()
     assert m["meta/skipped"] == 1 and m["meta/skipped_total"] == skipped + 1
-    for a, b in zip(jax.tree.leaves((eta, opt)), jax.tree.leaves((engine.eta, engine.opt_state))):
+    for a, b in zip(jax.tree.leaves((eta, opt)), jax.tree.leaves((engine.eta, engine.held.opt_state))):
         assert np.array_equal(np.asarray(a), np.asarray(b))  # not applied
     m = engine.step()
     assert m["meta/skipped"] == 0 and m["meta/skipped_total"] == skipped + 1
