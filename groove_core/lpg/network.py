@@ -56,14 +56,19 @@ class _ResetCell(nn.Module):
         return carry, h
 
 
-_BackwardScan = nn.scan(
-    _ResetCell,
-    variable_broadcast="params",
-    split_rngs={"params": False},
-    in_axes=0,
-    out_axes=0,
-    reverse=True,
-)
+def _backward_scan(cell):
+    return nn.scan(cell, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0, reverse=True)
+
+
+_BackwardScan = _backward_scan(_ResetCell)
+# Each step under jax.checkpoint: the backward pass keeps only the carry of each step and
+# recomputes the step's gates from it. The meta-gradient differentiates this scan inside
+# the K inner updates, and without it autodiff stacks about ten [T, B, H] residuals per
+# step and copies them again at every level of that nesting; recomputing the gates costs
+# one more forward of the cell, and on the 2-core CPU the whole meta-step is faster
+# (docs/results.md, "A faster meta-step"). The same operations run, so results do not change.
+# prevent_cse=False is safe under scan (JAX's advice) and lets XLA fuse more.
+_BackwardScanRemat = _backward_scan(nn.remat(_ResetCell, prevent_cse=False))
 
 
 class LPGNetwork(nn.Module):
@@ -71,6 +76,9 @@ class LPGNetwork(nn.Module):
     cell: str = "lstm"  # "lstm" (the paper) or "gru" (the public code)
     y_dim: int = Y_DIM
     embed_width: int = 16
+    # Recompute each RNN step in the backward pass instead of storing its activations
+    # (see `_BackwardScanRemat`); the parameters and the outputs are the same either way.
+    remat_steps: bool = True
 
     def __call__(self, inputs: LPGInputs):
         """``(pi_hat [T, B], y_hat [T, B, n])`` with ŷ as probabilities."""
@@ -100,7 +108,8 @@ class LPGNetwork(nn.Module):
             carry = (jnp.zeros((n, self.hidden), dtype), jnp.zeros((n, self.hidden), dtype))
         else:
             carry = jnp.zeros((n, self.hidden), dtype)
-        _, h = _BackwardScan(self.hidden, self.cell, name="rnn")(carry, (x, inputs.dones.reshape(t, -1)))
+        scan = _BackwardScanRemat if self.remat_steps else _BackwardScan
+        _, h = scan(self.hidden, self.cell, name="rnn")(carry, (x, inputs.dones.reshape(t, -1)))
         h = nn.relu(h)
         pi_hat = nn.Dense(1, name="pi_hat")(h)[..., 0]
         y_logits = nn.Dense(self.y_dim, name="y_hat")(h)
