@@ -15,6 +15,10 @@ Figures per (cell, score):
                             including evaluation of ended lifetimes, buffer updates and —
                             for algorithmic regret — the A2C antagonists of new levels,
                             so their cost is amortised over the steps measured
+  meta_step_median_s        the median of the same steps, each timed on its own (less
+                            moved by a few steps that another job slowed)
+  meta_step_cpu_s           the process's CPU seconds (all threads) per step: on a shared
+                            machine it moves less with the other jobs than wall time does
   meta_steps_per_s, lpg_transitions_per_s
   speedup_vs_reference      3.36 s (uniform) or 34.6 s (regret) ÷ meta_step_s
   peak_rss_gib              the process's peak resident memory so far
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import resource
+import statistics
 import sys
 import time
 
@@ -65,16 +70,22 @@ def measure(cell: str, score: str, args) -> None:
     for _ in range(args.warmup):
         state, _ = trainer.step(state)
     jax.block_until_ready(state.eta)
-    t = time.perf_counter()
+    each = []
+    t, cpu = time.perf_counter(), time.process_time()
     for _ in range(args.steps):
+        t_step = time.perf_counter()
         state, _ = trainer.step(state)
-    jax.block_until_ready(state.eta)
+        jax.block_until_ready(state.eta)
+        each.append(time.perf_counter() - t_step)
     step_s = (time.perf_counter() - t) / args.steps
+    cpu_s = (time.process_time() - cpu) / args.steps
     conf = dict(cell=cell, score=score, antagonist_seeds=cfg.antagonist.seeds, lifetimes=args.lifetimes, envs=args.envs, lifetime=args.lifetime,
                 hidden=args.hidden, K=cfg.meta.num_inner_updates, T=cfg.meta.rollout_len, steps=args.steps)
     emit("meta_init_s", init_s, "s", **conf)
     emit("meta_step_compile_s", compile_s, "s", **conf)
     emit("meta_step_s", step_s, "s", **conf)
+    emit("meta_step_median_s", statistics.median(each), "s", **conf)
+    emit("meta_step_cpu_s", cpu_s, "s", **conf)
     emit("meta_steps_per_s", 1.0 / step_s, "1/s", **conf)
     emit("lpg_transitions_per_s", trainer.transitions_per_step() / step_s, "transitions/s", **conf)
     emit("speedup_vs_reference", REFERENCE_S[score] / step_s, "x", reference_s=REFERENCE_S[score], **conf)

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from groove_core.agents.networks import Y_DIM
+from groove_core.lpg.cells import FusedGRUCell
 
 
 @struct.dataclass
@@ -42,6 +43,7 @@ class _ResetCell(nn.Module):
 
     hidden: int
     cell: str
+    fused: bool = True
 
     @nn.compact
     def __call__(self, carry, xs):
@@ -52,7 +54,8 @@ class _ResetCell(nn.Module):
         if self.cell == "lstm":
             carry, h = nn.OptimizedLSTMCell(self.hidden, name="core")(carry, x)
         else:
-            carry, h = nn.GRUCell(self.hidden, name="core")(carry, x)
+            gru = FusedGRUCell if self.fused else nn.GRUCell
+            carry, h = gru(self.hidden, name="core")(carry, x)
         return carry, h
 
 
@@ -61,13 +64,13 @@ def _backward_scan(cell):
 
 
 _BackwardScan = _backward_scan(_ResetCell)
-# Each step under jax.checkpoint: the backward pass keeps only the carry of each step and
+# Each step under jax.checkpoint: the backward pass keeps only each step's carry and
 # recomputes the step's gates from it. The meta-gradient differentiates this scan inside
-# the K inner updates, and without it autodiff stacks about ten [T, B, H] residuals per
-# step and copies them again at every level of that nesting; recomputing the gates costs
-# one more forward of the cell, and on the 2-core CPU the whole meta-step is faster
-# (docs/results.md, "A faster meta-step"). The same operations run, so results do not change.
-# prevent_cse=False is safe under scan (JAX's advice) and lets XLA fuse more.
+# the K inner updates; without the checkpoint, autodiff stacks about ten [T, B, H]
+# residuals per step and copies them again at every level of that nesting. Recomputing
+# costs one more forward of the cell, and on the 2-core CPU the meta-step is faster
+# (docs/results.md, "A faster meta-step"). It recomputes the same operations, so results
+# do not change. prevent_cse=False is safe under scan (JAX's advice) and lets XLA fuse more.
 _BackwardScanRemat = _backward_scan(nn.remat(_ResetCell, prevent_cse=False))
 
 
@@ -76,9 +79,11 @@ class LPGNetwork(nn.Module):
     cell: str = "lstm"  # "lstm" (the paper) or "gru" (the public code)
     y_dim: int = Y_DIM
     embed_width: int = 16
-    # Recompute each RNN step in the backward pass instead of storing its activations
-    # (see `_BackwardScanRemat`); the parameters and the outputs are the same either way.
-    remat_steps: bool = True
+    # The fast recurrence: each step recomputed in the backward pass instead of its
+    # activations stored (`_BackwardScanRemat`), and the GRU's gates in one matmul
+    # (`cells.FusedGRUCell`). False: flax's GRUCell with every activation stored, the
+    # plain reference the fast one is tested against. Parameters are the same either way.
+    fast: bool = True
 
     def __call__(self, inputs: LPGInputs):
         """``(pi_hat [T, B], y_hat [T, B, n])`` with ŷ as probabilities."""
@@ -108,8 +113,8 @@ class LPGNetwork(nn.Module):
             carry = (jnp.zeros((n, self.hidden), dtype), jnp.zeros((n, self.hidden), dtype))
         else:
             carry = jnp.zeros((n, self.hidden), dtype)
-        scan = _BackwardScanRemat if self.remat_steps else _BackwardScan
-        _, h = scan(self.hidden, self.cell, name="rnn")(carry, (x, inputs.dones.reshape(t, -1)))
+        scan = _BackwardScanRemat if self.fast else _BackwardScan
+        _, h = scan(self.hidden, self.cell, self.fast, name="rnn")(carry, (x, inputs.dones.reshape(t, -1)))
         h = nn.relu(h)
         pi_hat = nn.Dense(1, name="pi_hat")(h)[..., 0]
         y_logits = nn.Dense(self.y_dim, name="y_hat")(h)

@@ -1,0 +1,101 @@
+"""The fast LPG recurrence (steps recomputed in the backward pass, the GRU's gates in one
+matmul) against the plain one (flax's GRUCell, every activation stored): the same η, and
+one meta-step that agrees up to float reordering."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from groove_core.envs.levels import LevelDistribution
+from groove_core.lpg.meta import MetaConfig
+from groove_core.lpg.network import LPGNetwork, dummy_inputs, init_lpg
+from groove_core.lpg.rule import LPGRule
+from groove_core.metatrain import CurriculumConfig, MetaTrainConfig, MetaTrainer
+
+from tree_checks import assert_trees_close, assert_trees_equal
+
+RTOL = 1e-5
+
+
+def assert_state_close(a, b):
+    """Every float leaf allclose at RTOL, with an absolute floor of RTOL × the leaf's
+    largest magnitude: the agents' tables hold entries near zero, where one inner update's
+    step size (40) turns a last-bit difference of π̂ into a relative one above RTOL."""
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        y = np.asarray(y)
+        scale = float(np.max(np.abs(y))) if y.size and np.issubdtype(y.dtype, np.floating) else 0.0
+        assert_trees_close(x, y, rtol=RTOL, atol=RTOL * scale)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlainLPG(LPGRule):
+    """The same rule, its network the plain reference."""
+
+    @property
+    def network(self) -> LPGNetwork:
+        return dataclasses.replace(super().network, fast=False)
+
+
+def _config(rule) -> MetaTrainConfig:
+    # Short lifetimes, staggered: some rows end in the first step, so the step evaluates
+    # and restarts lifetimes too.
+    return MetaTrainConfig(
+        num_lifetimes=4,
+        meta=MetaConfig(num_envs=4, num_inner_updates=2, rollout_len=6),
+        lpg=rule,
+        levels=LevelDistribution(max_size=4, wall_cells=2, max_objects=2, max_steps_range=(8, 16), lifetime_range=(4, 8)),
+        curriculum=CurriculumConfig(score="uniform", capacity=8),
+        eval_episodes=4,
+        track_normalized_return=False,
+    )
+
+
+@pytest.mark.parametrize("cell", ["gru", "lstm"])
+def test_fast_and_plain_networks_draw_the_same_eta(cell):
+    net = LPGNetwork(hidden=8, cell=cell)
+    assert net.fast
+    fast = net.init(jax.random.PRNGKey(3), dummy_inputs())
+    plain = dataclasses.replace(net, fast=False).init(jax.random.PRNGKey(3), dummy_inputs())
+    assert_trees_equal(fast, plain)
+
+
+@pytest.mark.parametrize("cell", ["gru", "lstm"])
+def test_fast_network_recomputes_its_steps_in_the_backward_pass(cell):
+    """The fast path is not the plain one renamed: its gradient holds a checkpoint."""
+    eta = init_lpg(jax.random.PRNGKey(0), LPGRule(hidden=8, cell=cell))
+
+    def loss(net):
+        return lambda eta: jnp.sum(net.apply(eta, dummy_inputs(time=3, batch=2), method="logits")[0])
+
+    net = LPGNetwork(hidden=8, cell=cell)
+    assert "remat" in str(jax.make_jaxpr(jax.grad(loss(net)))(eta))
+    assert "remat" not in str(jax.make_jaxpr(jax.grad(loss(dataclasses.replace(net, fast=False))))(eta))
+
+
+@pytest.mark.parametrize("cell", ["gru", "lstm"])
+def test_one_meta_step_agrees_with_the_plain_network(cell):
+    fast = MetaTrainer(_config(LPGRule(hidden=8, cell=cell)))
+    plain = MetaTrainer(_config(PlainLPG(hidden=8, cell=cell)))
+    assert fast.rule.network.fast and not plain.rule.network.fast
+    state = fast.init()
+    assert_trees_equal(state, plain.init())
+
+    # The meta-gradient itself (Adam's first step would hide its scale).
+    key = jax.random.PRNGKey(1)
+    grad_fast, *_ = fast.learner.step(state.eta, state.lifetimes, key)
+    grad_plain, *_ = plain.learner.step(state.eta, state.lifetimes, key)
+    assert all(np.any(np.asarray(g) != 0) for g in jax.tree.leaves(grad_plain))
+    assert_trees_close(grad_fast, grad_plain, rtol=RTOL, atol=1e-8)
+
+    # The whole meta-step: η, the lifetimes (some ended and restarted), the buffer, metrics.
+    next_fast, metrics_fast = fast.step(state)
+    next_plain, metrics_plain = plain.step(state)
+    assert metrics_plain["lifetime/ended"] > 0
+    assert jax.tree.structure(next_fast) == jax.tree.structure(next_plain)
+    assert_state_close(next_fast, next_plain)
+    assert metrics_fast.keys() == metrics_plain.keys()
+    np.testing.assert_allclose([metrics_fast[k] for k in sorted(metrics_fast)],
+                               [metrics_plain[k] for k in sorted(metrics_plain)], rtol=RTOL, atol=1e-8)
