@@ -119,7 +119,10 @@ class LearnerPhase:
         k_agent, k_random = jax.random.split(jax.random.fold_in(key, row.astype(jnp.uint32)))
         n = self.eval_episodes
         final = evaluate_returns(k_agent, self.env, agent_policy(self.agent, params), level, n)
-        return final, random_policy_return(k_random, self.env, level, n), optimal_return(level)
+        # The DP over the env's own table (the level space's grids and objects): the same
+        # value, several times faster than over the padded 13×13×2⁸ states.
+        optimum = optimal_return(level, self.env.table_size, self.env.table_objects)
+        return final, random_policy_return(k_random, self.env, level, n), optimum
 
     def step(self, eta, life: lt.Lifetimes, key, offset: int = 0):
         """The learner phase on the rows ``offset … offset+B−1`` held in ``life``.
