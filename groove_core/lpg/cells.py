@@ -19,7 +19,6 @@ from typing import Any, Callable
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from flax.linen.linear import default_kernel_init
 
 GATES = ("r", "z", "n")
 
@@ -47,8 +46,9 @@ class FusedGRUCell(nn.Module):
     @nn.compact
     def __call__(self, carry, inputs):
         h = carry
-        orthogonal = nn.initializers.orthogonal()
-        i = [_Dense(self.features, True, default_kernel_init, name=f"i{g}")(inputs.shape[-1]) for g in GATES]
+        # nn.GRUCell's initialisers: lecun_normal (flax's Dense default) and orthogonal.
+        lecun, orthogonal = nn.initializers.lecun_normal(), nn.initializers.orthogonal()
+        i = [_Dense(self.features, True, lecun, name=f"i{g}")(inputs.shape[-1]) for g in GATES]
         hh = [_Dense(self.features, g == "n", orthogonal, name=f"h{g}")(self.features) for g in GATES]
         w_i = jnp.concatenate([k for k, _ in i], axis=-1)  # [F, 3H]
         b_i = jnp.concatenate([b for _, b in i], axis=-1)
