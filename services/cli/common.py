@@ -30,14 +30,15 @@ def run_directory(ref: str, tracking_uri: str | None, flag: str) -> Path:
             raise
     from services import tracking
 
-    client = tracking.connect(tracking_uri or paths.default_tracking_uri())
+    uri = tracking_uri or paths.default_tracking_uri()
+    client = tracking.connect(uri)
     try:
         tag = client.get_run(ref).data.tags.get("groove.checkpoint_dir")
     except Exception:
-        tag = None
+        raise RuntimeFailure(f"{flag} {ref}: no such run in {uri}, and no {paths.checkpoint_root() / ref}") from None
     if tag and Path(tag).is_dir():
         return Path(tag)
-    raise RuntimeFailure(f"{flag} {ref}: no checkpoints found for this run")
+    raise RuntimeFailure(f"{flag} {ref}: the run's checkpoint directory {tag or '(none recorded)'} does not exist")
 
 
 def looks_like_run_id(ref: str) -> bool:

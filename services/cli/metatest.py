@@ -171,37 +171,25 @@ def _check_atari(games) -> None:
         raise UsageError(f"--envs: no ALE ROM for {', '.join(missing)}")
 
 
-def checkpoint_dir(args, root: Path | None = None) -> Path:
+def checkpoint_dir(args) -> Path:
     """The checkpoint directory of ``--checkpoint`` or ``--run-id``; UsageError when there is
     none (nothing to meta-test is a usage error, caught before work starts)."""
     from services import checkpoints
+    from services.cli.common import run_directory
 
     if args.checkpoint is not None:
         path = Path(args.checkpoint).expanduser()
         if not path.is_dir():
             raise UsageError(f"--checkpoint {args.checkpoint}: no such directory")
     else:
-        path = _run_checkpoint_dir(args.run_id, args.tracking_uri, root or paths.checkpoint_root())
+        try:
+            path = run_directory(args.run_id, args.tracking_uri, "--run-id")
+        except RuntimeFailure as e:
+            raise UsageError(str(e)) from None
     if not checkpoints.Checkpointer(path).steps():
         raise UsageError(f"{'--checkpoint' if args.checkpoint else '--run-id'} {args.checkpoint or args.run_id}: "
                          f"no checkpoint in {path}")
     return path.resolve()
-
-
-def _run_checkpoint_dir(run_id: str, uri: str | None, root: Path) -> Path:
-    if "/" not in run_id and (root / run_id).is_dir():
-        return root / run_id
-    from services import tracking
-
-    client = tracking.connect(uri or paths.default_tracking_uri())
-    try:
-        tag = client.get_run(run_id).data.tags.get("groove.checkpoint_dir")
-    except Exception:
-        raise UsageError(f"--run-id {run_id}: no such run in {uri or paths.default_tracking_uri()} "
-                         f"and no {root / run_id}") from None
-    if not tag or not Path(tag).is_dir():
-        raise UsageError(f"--run-id {run_id}: the run's checkpoint directory {tag or '(none recorded)'} does not exist")
-    return Path(tag)
 
 
 def _model_source(args):
