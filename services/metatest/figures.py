@@ -55,6 +55,9 @@ def save(fig, path: str | Path) -> list[Path]:
     path = Path(path).with_suffix(".png")
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    fig.savefig(path.with_suffix(".svg"))
+    # No date, and clip-path ids from a fixed salt: the same figure gives the same bytes,
+    # so a committed SVG changes only when what it shows does.
+    with plt.rc_context({"svg.hashsalt": "groove"}):
+        fig.savefig(path.with_suffix(".svg"), metadata={"Date": None})
     plt.close(fig)
     return [path, path.with_suffix(".svg")]
