@@ -7,6 +7,7 @@ experiment, the run's creation and reopening, and the source tags the UI shows.
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import urllib.parse
@@ -67,6 +68,11 @@ def connect(uri: str):
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
     except Exception as e:  # mlflow raises many kinds: connection, store, URI errors
+        if _refused_credentials(e):
+            who = "the credentials in MLFLOW_TRACKING_USERNAME/PASSWORD" if os.environ.get(
+                "MLFLOW_TRACKING_USERNAME") else "a request without credentials"
+            raise RuntimeFailure(f"MLflow tracking URI {uri} refused {who} (HTTP {_refused_credentials(e)}); "
+                                 "set MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD") from None
         raise RuntimeFailure(f"MLflow tracking URI {uri} unreachable: {one_line(e)}") from None
     finally:
         if fresh:
@@ -80,6 +86,14 @@ def connect(uri: str):
 # What MLflow 3.18 opens a sqlite store with when no artifact root is given
 # (`mlflow.tracking._tracking_service.utils._get_sqlalchemy_store`).
 _ARTIFACT_ROOT_ENV = "_MLFLOW_SERVER_ARTIFACT_ROOT"
+
+
+def _refused_credentials(e: Exception) -> int | None:
+    """401 or 403 when a server with authentication (MLflow's basic-auth app, or a proxy in
+    front) refused the request, else None. MLflow's REST client reports the status only in
+    its message: "... failed with error code 401 != 200"."""
+    match = re.search(r"error code (40[13])\b", str(e))
+    return int(match.group(1)) if match else None
 
 
 def _check_listening(uri: str, timeout: float = 5.0) -> None:
