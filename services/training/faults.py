@@ -40,10 +40,15 @@ class FaultLog:
     buffer_restores: int = 0
     buffer_restored_from: int = -1  # the checkpoint step of the last restore (-1: none)
     lost_between: int = 0  # rows lost between steps (found by a snapshot), not yet reported
+    # Scorers are started by the buffer actor, which owns them: a buffer that dies takes
+    # the ones it started with it, and its successor counts from 0. This keeps the
+    # replacements the lost buffers had made, so the run's count only grows.
+    scorers_replaced_before: int = 0
 
-    def metrics(self, lost_rows: int, answered: int) -> dict:
+    def metrics(self, lost_rows: int, answered: int, buffer_stats: dict) -> dict:
         lost_rows, self.lost_between = lost_rows + self.lost_between, 0
         out = {
+            "scorer/replaced": self.scorers_replaced_before + buffer_stats.get("scorer/replaced", 0),
             "fault/learners_replaced": self.learners_replaced,
             "fault/buffer_restores": self.buffer_restores,
             "fault/lost_lifetimes": lost_rows,  # this step's, and those lost since the last
@@ -199,6 +204,7 @@ def _restore_buffer(engine) -> None:
     engine.buffer = engine.new_buffer(placement.replacement_share(1, engine.cpu_share))
     engine.pending = [(who, ref) for who, ref in engine.pending if who >= 0]  # the dead actor's calls
     engine.faults.buffer_restores += 1
+    engine.faults.scorers_replaced_before += engine.buffer_stats.pop("scorer/replaced", 0)  # once, if retried
     engine.faults.buffer_restored_from = engine.saved_step
     engine.flush_restarts()
     wait(engine)

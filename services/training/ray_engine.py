@@ -157,7 +157,7 @@ class RayEngine:
                               skipped_steps=h.skipped_steps + (1 - finite.astype(jnp.int32)),
                               lifetimes_ended=h.lifetimes_ended + evaluated)
         out.update(self.buffer_stats)
-        out.update(self.faults.metrics(int(lost.size), len(answers)))
+        out.update(self.faults.metrics(int(lost.size), len(answers), self.buffer_stats))
         out.update({"lifetime/ended": evaluated, "meta/skipped_total": self.skipped_total})
         clock.tick("metrics")
         self.timings, time_metrics = summaries.timings(clock, live)

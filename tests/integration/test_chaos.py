@@ -195,7 +195,7 @@ def test_chaos_under_load(tmp_path, capsys):
 
     # What the fault counters say: each driver process counts from 0, over the steps it
     # took (the first one's steps after its last checkpoint were taken again by the
-    # second); the scorer count is the buffer actor's, so a restored buffer starts it again.
+    # second).
     def added(key):
         total = 0
         for rows in segments:
@@ -224,7 +224,8 @@ def test_chaos_under_load(tmp_path, capsys):
     if os.environ.get("GROOVE_CHAOS_REPORT"):
         Path(os.environ["GROOVE_CHAOS_REPORT"]).write_text(line + "\n")
     # Every kill was seen and recovered from: one replacement per learner killed, one
-    # restore per buffer killed (a restored buffer may replace a dead scorer once more).
+    # restore per buffer killed. A buffer killed takes the scorers it had started in place
+    # of dead ones with it (it owns them), and its successor replaces those once more.
     assert replaced == kills["learner"] and restores == kills["buffer"], report
     assert report["scorer_replacements"] >= kills["scorer"] and kills["driver"] == 1
     assert antagonists["levels"] >= 1 and antagonists["all_runs"] >= 1

@@ -170,6 +170,16 @@ def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     assert faults.call_buffer(engine, "stats")["scorer/replaced"] >= 1
     ids = np.asarray(state.lifetimes.level_ids)
     assert (np.asarray(antagonist_cache.lookup(state.cache, ids)[1]) > 0).all()
+    # A buffer that dies takes the scorer it started in place of the dead one with it (it
+    # owns it); its successor, handed the run's first scorers, replaces the dead one again.
+    # The run's count keeps what the lost buffer had counted, so it only grows.
+    replaced = engine.step()["scorer/replaced"]
+    assert replaced >= 1
+    sigkill(engine.buffer)
+    counts = [engine.step()["scorer/replaced"] for _ in range(3)]
+    engine.snapshot()  # every refresh applied: the successor's jobs ran
+    counts.append(engine.step()["scorer/replaced"])
+    assert min(counts) >= replaced and counts[-1] >= replaced + 1, counts
 
 
 def test_learner_found_dead_at_a_snapshot_restarts_fresh(engine):
