@@ -128,11 +128,15 @@ def main(argv=None) -> None:
     p.add_argument("--num-cpus", type=int, default=os.cpu_count())
     args = p.parse_args(argv)
 
+    from services.runtime.cluster import loopback_ray
+
+    loopback_ray()  # before ray is imported: every server of this cluster on 127.0.0.1
     import ray
 
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/jaxcache")
     temp = tempfile.mkdtemp(prefix="groove-scaling-", dir="/tmp")
-    ray.init(num_cpus=args.num_cpus, include_dashboard=False, _temp_dir=temp, log_to_driver=False)
+    ray.init(num_cpus=args.num_cpus, include_dashboard=False, _temp_dir=temp, log_to_driver=False,
+             _node_ip_address="127.0.0.1")
     try:
         for n in args.learners:
             measure(n, args)

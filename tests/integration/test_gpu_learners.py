@@ -24,12 +24,15 @@ REPO = Path(__file__).resolve().parents[2]
 SCRIPT = textwrap.dedent(
     """
     import json, sys
+    from services.runtime.cluster import loopback_ray
+    loopback_ray()  # every server of this cluster on 127.0.0.1
     import ray
     from groove_core.metatrain import trainer_for
     from services.config import job as config
     from services.training.ray_engine import RayEngine
 
-    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, _temp_dir=sys.argv[1], log_to_driver=False)
+    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, _temp_dir=sys.argv[1], log_to_driver=False,
+             _node_ip_address="127.0.0.1")
     job = config.resolve("smoke", overrides=["lifetimes_per_learner=2", "num_lifetimes=4"], flags={"num_learners": 2})
     use_gpu = config.check_cluster(job, ray.cluster_resources().get("GPU", 0))
     engine = RayEngine(job, use_gpu)

@@ -1,15 +1,18 @@
-"""Before/after of `meta_step.py`: two source trees measured alternately in one invocation.
+"""Before/after of a benchmark: two source trees measured alternately in one invocation.
 
     git worktree add /tmp/base <old commit>
-    python benchmarks/ab_meta_step.py --base /tmp/base [--alternations 3] [--out FILE] \\
-        -- --cells gru --scores uniform --steps 20 --warmup 4
+    python benchmarks/ab.py --base /tmp/base [--new TREE] [--bench meta_step.py] [--each-tree-script] \
+        [--alternations 3] [--out FILE] -- --cells gru --scores uniform --steps 20 --warmup 4
 
-Each alternation runs this tree's `benchmarks/meta_step.py` once with the base tree's
-`groove_core` and once with this tree's (a fresh process each, the order flipped every
-alternation), so both are measured by the same script under the same load, and only the
-core differs. Every JSON line of the runs is printed and appended to ``--out`` with
-``tree`` (base/new), its commit, the alternation and the load average before the run; at
-the end, one ``ab_summary`` line per figure gives both medians and their ratio.
+Each alternation runs the benchmark once on the base tree and once on the new one (this
+checkout unless ``--new``; a fresh process each, the order flipped every alternation), so
+both run under the same load. By default the script is the new tree's, run with the
+other tree's code first on the path: only the code differs, not the measuring. With
+``--each-tree-script`` each tree runs its own copy, for a benchmark whose imports moved
+between the two (`scaling.py` across the `services/` layout). Every JSON line of the runs
+is printed and appended to ``--out`` with ``tree`` (base/new), its commit, the
+alternation and the load average before the run; at the end, one ``ab_summary`` line per
+figure gives both medians and their ratio.
 """
 
 from __future__ import annotations
@@ -33,33 +36,41 @@ def commit(tree: Path) -> str:
     return out.stdout.strip() + ("+dirty" if dirty else "")
 
 
-def run(tree: Path, bench_args: list[str]) -> list[dict]:
+def run(tree: Path, script: Path, bench_args: list[str]) -> list[dict]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    proc = subprocess.run([sys.executable, str(HERE / "meta_step.py"), *bench_args], cwd=tree, env=env,
+    proc = subprocess.run([sys.executable, str(script), *bench_args], cwd=tree, env=env,
                           capture_output=True, text=True)
     if proc.returncode:
-        raise SystemExit(f"meta_step.py failed on {tree}: {proc.stderr.strip().splitlines()[-1:]}")
+        raise SystemExit(f"{script.name} failed on {tree}: {proc.stderr.strip().splitlines()[-1:]}")
     return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", required=True, type=Path, help="the old commit's worktree")
+    p.add_argument("--new", type=Path, default=NEW, help="the new tree (default: this checkout)")
+    p.add_argument("--bench", default="meta_step.py", help="a script in benchmarks/")
+    p.add_argument("--each-tree-script", action="store_true", help="each tree runs its own copy of --bench")
     p.add_argument("--alternations", type=int, default=3)
     p.add_argument("--out", type=Path, default=None, help="append every JSON line here too")
-    p.add_argument("bench_args", nargs=argparse.REMAINDER, help="after --: meta_step.py's flags")
+    p.add_argument("bench_args", nargs=argparse.REMAINDER, help="after --: the benchmark's flags")
     args = p.parse_args()
-    if not (args.base / "groove_core").is_dir():
-        p.error(f"--base {args.base} holds no groove_core")
+    for flag, tree in (("--base", args.base), ("--new", args.new)):
+        if not (tree / "groove_core").is_dir():
+            p.error(f"{flag} {tree} holds no groove_core")
     bench_args = [a for a in args.bench_args if a != "--"]
-    trees = {"base": args.base.resolve(), "new": NEW}
+    trees = {"base": args.base.resolve(), "new": args.new.resolve()}
+    script = {name: (tree if args.each_tree_script else NEW) / "benchmarks" / args.bench for name, tree in trees.items()}
+    for name, path in script.items():
+        if not path.is_file():
+            p.error(f"--bench {args.bench}: no {path}")
     commits = {name: commit(tree) for name, tree in trees.items()}
     rows = []
     out = args.out.open("a") if args.out else None
     for i in range(args.alternations):
         for name in (("base", "new") if i % 2 == 0 else ("new", "base")):
             load = os.getloadavg()[0]
-            for row in run(trees[name], bench_args):
+            for row in run(trees[name], script[name], bench_args):
                 row.update(tree=name, commit=commits[name], alternation=i, load1_before=round(load, 2))
                 rows.append(row)
                 line = json.dumps(row)
