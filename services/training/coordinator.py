@@ -82,6 +82,8 @@ class Coordinator:
         abstract = checkpoints.abstract_state(self.job)
         restored = self.checkpointer.restore(abstract)
         self.engine.start(restored.state)
+        if hasattr(self.engine, "faults"):  # the run's fault counts go on from the checkpoint's
+            self.engine.faults.load(restored.meta.get("fault_counts", {}))
         if self.metatest is not None:
             for step in lost:
                 if step in self.checkpointer.steps():
@@ -90,7 +92,10 @@ class Coordinator:
 
     def checkpoint(self) -> int:
         state = self.engine.snapshot()
-        step = self.checkpointer.save(state, self.checkpoint_meta)
+        meta = dict(self.checkpoint_meta)
+        if hasattr(self.engine, "faults"):
+            meta["fault_counts"] = self.engine.faults.counts(self.engine.buffer_stats)
+        step = self.checkpointer.save(state, meta)
         self.last_saved = step
         if self.tracker is not None and self.job.top_levels:
             out = render_top_levels(state, self.job.top_levels, self.artifact_dir / "levels" / f"step_{step:06d}")

@@ -45,10 +45,22 @@ class FaultLog:
     # replacements the lost buffers had made, so the run's count only grows.
     scorers_replaced_before: int = 0
 
+    def counts(self, buffer_stats: dict) -> dict:
+        """The run's fault counts so far, as a checkpoint keeps them for a resumed run."""
+        return {"learners_replaced": self.learners_replaced, "buffer_restores": self.buffer_restores,
+                "scorers_replaced": self.scorers_replaced_before + buffer_stats.get("scorer/replaced", 0)}
+
+    def load(self, counts: dict) -> None:
+        """Go on from a checkpoint's `counts` (none in a checkpoint of a fresh or older run)."""
+        self.learners_replaced = int(counts.get("learners_replaced", 0))
+        self.buffer_restores = int(counts.get("buffer_restores", 0))
+        self.scorers_replaced_before = int(counts.get("scorers_replaced", 0))
+
     def metrics(self, lost_rows: int, answered: int, buffer_stats: dict) -> dict:
         lost_rows, self.lost_between = lost_rows + self.lost_between, 0
+        counts = self.counts(buffer_stats)
         out = {
-            "scorer/replaced": self.scorers_replaced_before + buffer_stats.get("scorer/replaced", 0),
+            "scorer/replaced": counts["scorers_replaced"],
             "fault/learners_replaced": self.learners_replaced,
             "fault/buffer_restores": self.buffer_restores,
             "fault/lost_lifetimes": lost_rows,  # this step's, and those lost since the last

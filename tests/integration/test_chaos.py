@@ -193,17 +193,18 @@ def test_chaos_under_load(tmp_path, capsys):
     jobs = [init_job(trainer), *read_jobs(journal, treedef)]
     antagonists = check_antagonists(trainer.curriculum, state.cache, sample, jobs)
 
-    # What the fault counters say: each driver process counts from 0, over the steps it
-    # took (the first one's steps after its last checkpoint were taken again by the
-    # second).
+    # What the fault counters say. The resumed driver's go on from its checkpoint's, which
+    # its "resumed at" line gives: the first process counted up to its last row, the second
+    # added what it counted past the checkpoint's value.
+    carried = {k.replace(" ", "_"): int(v) for k, v in re.findall(
+        r"(learners replaced|buffer restores|scorers replaced) (\d+)", drivers[-1].out.read_text())}
+    counter_of = {"fault/learners_replaced": "learners_replaced", "fault/buffer_restores": "buffer_restores",
+                  "scorer/replaced": "scorers_replaced"}
+
     def added(key):
-        total = 0
-        for rows in segments:
-            prev = 0
-            for r in rows:
-                v = int(r["metrics"].get(key, 0))
-                total, prev = total + v - (prev if v >= prev else 0), v
-        return total
+        first, second = segments
+        last = lambda rows: int(rows[-1]["metrics"].get(key, 0)) if rows else None  # noqa: E731
+        return last(first) + (last(second) - carried.get(counter_of[key], 0) if second else 0)
 
     replaced, restores = added("fault/learners_replaced"), added("fault/buffer_restores")
     lost = sum(int(r["metrics"].get("fault/lost_lifetimes", 0)) for rows in segments for r in rows)

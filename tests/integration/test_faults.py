@@ -247,3 +247,26 @@ def test_sigkilled_train_resumes_from_the_last_complete_checkpoint(ray_cluster, 
     assert client.get_run(run_id).info.status == "FINISHED"
     # The steps after the last checkpoint ran twice but are logged once.
     assert sorted(m.step for m in client.get_metric_history(run_id, "meta/loss")) == list(range(1, total + 1))
+
+
+def test_a_resumed_run_counts_faults_on_from_its_checkpoint(engine, job, tmp_path):
+    """The fault counters go into the checkpoint and a resumed engine goes on from them, so
+    MLflow's `fault/*` series of a resumed run never drop back to 0."""
+    from services.training.coordinator import Coordinator
+
+    engine.step()
+    counts = engine.faults.counts(engine.buffer_stats)
+    assert counts["learners_replaced"] >= 1 and counts["buffer_restores"] >= 1  # the kills above
+    checkpointer = Checkpointer(tmp_path / "run")
+    coordinator = Coordinator(job, checkpointer, engine=engine)
+    step = coordinator.checkpoint()
+    checkpointer.wait()
+    assert checkpointer.latest_meta()["fault_counts"] == counts
+
+    engine.faults.learners_replaced = engine.faults.buffer_restores = engine.faults.scorers_replaced_before = 0
+    assert Coordinator(job, checkpointer, engine=engine).start_from_checkpoint() == step
+    m = engine.step()
+    assert m["fault/learners_replaced"] >= counts["learners_replaced"]
+    assert m["fault/buffer_restores"] >= counts["buffer_restores"]
+    assert m["scorer/replaced"] >= counts["scorers_replaced"]
+    checkpointer.close()
