@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax
 import pytest
+from hypothesis import settings
 
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     jax.config.update(
@@ -18,6 +19,13 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     )
 # Cache even quick compiles: tests compile many small functions.
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+
+# Property tests draw the same examples on every run, so the suite passes or fails the
+# same way on every clone (a random draw once found an edge in CI's third run in a row).
+# Explore new examples with `pytest --hypothesis-profile explore`.
+settings.register_profile("default", derandomize=True, database=None)
+settings.register_profile("explore", max_examples=1000, derandomize=False)
+settings.load_profile("default")
 
 
 @pytest.fixture(scope="session")

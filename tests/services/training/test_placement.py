@@ -18,6 +18,7 @@ def test_share_fits_node_by_node():
     assert fit_share([2.0], 3) == 0.6666  # floored: three of 0.6667 would not fit in 2 CPUs
     assert fit_share([2.0], 1) == 1.0  # at most the cap
     assert fit_share([2.0], 1, cap=0.25) == 0.25
+    assert fit_share([2.0], 1, cap=1 - 2**-53) == 1.0  # a cap within float error of 1 is 1
     # Three 1-CPU nodes hold five actors at 0.5, not at 3/5: 0.6 fits once per node.
     assert fit_share([1.0, 1.0, 1.0], 5) == 0.5
     assert fit_share([0.0002], 5) == 0.0  # nothing fits: the actors reserve no CPU
@@ -27,7 +28,9 @@ def test_share_fits_node_by_node():
 @given(st.lists(st.floats(0.0, 16.0), max_size=6), st.integers(1, 40), st.floats(0.01, 1.0))
 def test_share_is_the_largest_that_fits(capacities, count, cap):
     share = fit_share(capacities, count, cap)
-    assert 0.0 <= share <= cap
+    # At most the cap as Ray's units hold it: floored, with the float error of a cap such
+    # as 0.3 (2999.9999… units) or 1 − 2⁻⁵³ (9999.9999… units: the cap is 1) taken as whole.
+    assert 0.0 <= share and round(share * UNITS) <= int(cap * UNITS + 1e-6)
     assert share == round(share * UNITS) / UNITS
     if share > 0:
         assert slots(capacities, share) >= count
