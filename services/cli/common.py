@@ -6,6 +6,7 @@ No command module imports another; what two of them need lives here (`tests/test
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
@@ -92,6 +93,28 @@ def progress_bar(total: int, desc: str, unit: str = "update", delay: float = 2.0
 
 def show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"groove: warning: {message}", file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def interrupt_on_stop_signals():
+    """Within it, Ctrl-C and SIGTERM (what `ray job stop` and a process manager send) raise
+    KeyboardInterrupt, so the command stops through its own cleanup and says so in one line.
+    Also where SIGINT came in ignored (a shell's background job hands SIG_IGN down, and
+    Python keeps it), and where Ray's driver installed its SIGTERM handler (which dumps a
+    stack and aborts)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def install_stop_signals(stop: threading.Event, message: str):

@@ -22,10 +22,12 @@ names one, else a run of its own in experiment ``groove-metatest``.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
 
+from services.cli.common import interrupt_on_stop_signals
 from services.runtime import paths
 from services.runtime.cluster import connect_ray
 from services.runtime.errors import RuntimeFailure, UsageError, check_writable, logged_failure, one_line
@@ -267,11 +269,14 @@ def run(args) -> int:
     if not args.in_process:
         import warnings
 
-
         with warnings.catch_warnings():
             # JAX is imported by then (the suites were checked); Ray's forked helpers never run JAX.
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
             started_ray = connect_ray(args.address)
+    # Ctrl-C or SIGTERM (`ray job stop`) ends the run as KILLED, in one line; without this
+    # Ray's handler answers SIGTERM with a stack dump and an abort.
+    stop_signals = contextlib.ExitStack()
+    stop_signals.enter_context(interrupt_on_stop_signals())
     status = "FAILED"
     try:
         if client is not None:
@@ -314,6 +319,7 @@ def run(args) -> int:
             import ray
 
             ray.shutdown()
+        stop_signals.close()
 
 
 def _table(result) -> str:

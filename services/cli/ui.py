@@ -23,11 +23,11 @@ The server runs tethered (`services.runtime.tether`): it stops when ``groove ui`
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
 
+from services.cli.common import interrupt_on_stop_signals
 from services.runtime import paths, tether
 from services.runtime.errors import RuntimeFailure, UsageError
 
@@ -87,34 +87,27 @@ def run(args) -> int:
     _check(uri, args.port)
     # Ctrl-C and SIGTERM stop it, even where SIGINT came in ignored (a test runner started
     # in the background by a shell hands SIG_IGN down to its children, and Python keeps it).
-    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     proc = None
-    try:
-        # The tether holds the read end of stdin: when this process ends, by any means, the
-        # server's process group is stopped. Its own session: a terminal's Ctrl-C reaches
-        # this process only, which then stops the server in order.
-        proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port)], env=server_env(),
-                                stdin=subprocess.PIPE, start_new_session=True)
-        # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
-        # "mlflow.workflowType"); this query opens the model-training view, runs first.
-        print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?workflowType=machine_learning "
-              "(Ctrl-C to stop)", flush=True)
-        code = proc.wait()
-    except KeyboardInterrupt:
-        if proc is not None:
-            _stop(proc)
-        print("groove ui: stopped", file=sys.stderr, flush=True)
-        return 0
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with interrupt_on_stop_signals():
+        try:
+            # The tether holds the read end of stdin: when this process ends, by any means, the
+            # server's process group is stopped. Its own session: a terminal's Ctrl-C reaches
+            # this process only, which then stops the server in order.
+            proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port)],
+                                    env=server_env(), stdin=subprocess.PIPE, start_new_session=True)
+            # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
+            # "mlflow.workflowType"); this query opens the model-training view, runs first.
+            print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?"
+                  "workflowType=machine_learning (Ctrl-C to stop)", flush=True)
+            code = proc.wait()
+        except KeyboardInterrupt:
+            if proc is not None:
+                _stop(proc)
+            print("groove ui: stopped", file=sys.stderr, flush=True)
+            return 0
     if code != 0:
         raise RuntimeFailure(f"the MLflow server exited with code {code}")
     return 0
-
-
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
 
 
 def _stop(proc: subprocess.Popen) -> None:
