@@ -181,22 +181,15 @@ def recover_learners(engine) -> None:
 
 def gather_lifetimes(engine) -> list:
     """Every learner's rows (restarts applied), replacing learners found dead first."""
-    import ray
-
     while True:
         engine.flush_restarts()
         wait(engine)
         if engine.faults.dead:
             recover_learners(engine)
             continue
-        parts = []
-        for i, lr in enumerate(engine.learners):
-            try:
-                parts.append(ray.get(lr.lifetimes.remote()))
-            except lost_errors():
-                engine.faults.dead.add(i)
+        parts = answers(engine, [lr.lifetimes.remote() for lr in engine.learners])
         if not engine.faults.dead:
-            return parts
+            return [parts[i] for i in sorted(parts)]
 
 
 def restore_buffer(engine) -> None:
@@ -223,12 +216,8 @@ def _restore_buffer(engine) -> None:
     size = engine.trainer.cfg.num_lifetimes
     live_ids = np.full(size, -1, np.int32)
     levels = None
-    for i, lr in enumerate(engine.learners):
-        try:
-            ids, lv = ray.get(lr.live.remote())
-        except lost_errors():  # its rows restart as lost rows
-            engine.faults.dead.add(i)
-            continue
+    live = answers(engine, [lr.live.remote() for lr in engine.learners])  # a dead one's rows restart as lost rows
+    for i, (ids, lv) in sorted(live.items()):
         rows = engine.rows_of(i)
         live_ids[rows] = ids
         if levels is None:
