@@ -270,7 +270,7 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
                 warnings.showwarning = show_warning
                 if plan.resume_meta is not None:
                     start = coord.start_from_checkpoint()
-                    _say(f"groove train: resumed at meta-step {start}{_faults_so_far(engine)}")
+                    _say(f"groove train: resumed at meta-step {start}{_faults_so_far(coord.engine.fault_counts())}")
                 else:
                     start = coord.start_fresh()
                 bar = MetaTrainProgress(job.max_steps, start)
@@ -334,10 +334,8 @@ def _final_line(step: int, run_id: str, uri: str, hook) -> str:
             f"Next: groove metatest --run-id {run_id} --suite gridworld{store}; {ui}")
 
 
-def _faults_so_far(engine) -> str:
+def _faults_so_far(counts: dict) -> str:
     """What a resumed run's fault counters go on from (the checkpoint's), if it had any."""
-    faults = getattr(engine, "faults", None)
-    counts = faults.counts(engine.buffer_stats) if faults is not None else {}
     if not any(counts.values()):
         return ""
     return " (faults so far: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items()) + ")"

@@ -82,8 +82,7 @@ class Coordinator:
         abstract = checkpoints.abstract_state(self.job)
         restored = self.checkpointer.restore(abstract)
         self.engine.start(restored.state)
-        if hasattr(self.engine, "faults"):  # the run's fault counts go on from the checkpoint's
-            self.engine.faults.load(restored.meta.get("fault_counts", {}))
+        self.engine.go_on_counting(restored.meta.get("fault_counts", {}))  # the run's, not this process's
         if self.metatest is not None:
             for step in lost:
                 if step in self.checkpointer.steps():
@@ -92,10 +91,7 @@ class Coordinator:
 
     def checkpoint(self) -> int:
         state = self.engine.snapshot()
-        meta = dict(self.checkpoint_meta)
-        if hasattr(self.engine, "faults"):
-            meta["fault_counts"] = self.engine.faults.counts(self.engine.buffer_stats)
-        step = self.checkpointer.save(state, meta)
+        step = self.checkpointer.save(state, {**self.checkpoint_meta, "fault_counts": self.engine.fault_counts()})
         self.last_saved = step
         if self.tracker is not None and self.job.top_levels:
             out = render_top_levels(state, self.job.top_levels, self.artifact_dir / "levels" / f"step_{step:06d}")

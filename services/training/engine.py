@@ -22,6 +22,8 @@ class Engine(Protocol):
     def step(self) -> dict: ...
     def snapshot(self) -> MetaTrainState: ...
     def close(self) -> None: ...
+    def fault_counts(self) -> dict: ...  # the run's fault counts, kept in its checkpoints
+    def go_on_counting(self, counts: dict) -> None: ...  # from a checkpoint's fault counts
 
     @property
     def step_count(self) -> int: ...
@@ -65,6 +67,12 @@ class LocalEngine:
         return self.state
 
     def close(self) -> None:
+        pass
+
+    def fault_counts(self) -> dict:
+        return {}  # one process, nothing to lose but all of it
+
+    def go_on_counting(self, counts: dict) -> None:
         pass
 
 

@@ -120,6 +120,12 @@ class RayEngine:
         for a in (*self.learners, self.buffer, *self.scorers):
             faults.kill(a)
 
+    def fault_counts(self) -> dict:
+        return self.faults.counts(self.buffer_stats)
+
+    def go_on_counting(self, counts: dict) -> None:
+        self.faults.load(counts)
+
     # -- one meta-step --------------------------------------------------------------------
 
     def step(self) -> dict:

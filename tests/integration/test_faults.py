@@ -255,7 +255,7 @@ def test_a_resumed_run_counts_faults_on_from_its_checkpoint(engine, job, tmp_pat
     from services.training.coordinator import Coordinator
 
     engine.step()
-    counts = engine.faults.counts(engine.buffer_stats)
+    counts = engine.fault_counts()
     assert counts["learners_replaced"] >= 1 and counts["buffer_restores"] >= 1  # the kills above
     checkpointer = Checkpointer(tmp_path / "run")
     coordinator = Coordinator(job, checkpointer, engine=engine)
