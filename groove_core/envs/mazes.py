@@ -48,9 +48,12 @@ def _log_uniform(rng, lo, hi, n):
     return np.exp(math.log(lo) + rng.random(n) * (math.log(hi) - math.log(lo)))
 
 
-def maze_level(seed: int, size: int = MAX_SIZE) -> Level:
-    """The maze of ``seed``."""
-    rng = np.random.default_rng(np.random.SeedSequence([0x3A2E, seed]))
+def maze_level(seed: int, size: int = MAX_SIZE, generator: int = 0) -> Level:
+    """The maze of ``seed`` in the set of ``generator`` (0: the first campaign's 13×13 set,
+    whose draws stay as they were; any other generator or size draws from a stream of its
+    own, so a set never shares a maze with another)."""
+    entropy = [0x3A2E, seed] if (generator, size) == (0, MAX_SIZE) else [0x3A2E, seed, generator, size]
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
     grid = carve(size, rng)
     padded = np.ones((MAX_SIZE, MAX_SIZE), bool)
     padded[:size, :size] = grid
@@ -74,3 +77,23 @@ def maze_level(seed: int, size: int = MAX_SIZE) -> Level:
         max_steps=jnp.int32(int(rng.integers(100, 251))),
         lifetime=jnp.int32(MAZE_LIFETIME),
     )
+
+
+# -- evaluation-only variants: one axis of a maze changed at a time --------------------------
+
+# The `cpu` preset's longest training lifetime (its lifetime_range is [50, 150] updates):
+# a maze at this budget asks for no more learning than training ever did.
+TRAINING_LIFETIME = 150
+
+
+def open_level(level: Level) -> Level:
+    """The maze's grid with its walls taken out: the same size, start, objects, rewards,
+    episode length and lifetime on an open grid (cells outside the grid stay walls)."""
+    size = int(level.height)
+    walls = np.ones((MAX_SIZE, MAX_SIZE), bool)
+    walls[:size, :size] = False
+    return level.replace(walls=jnp.asarray(walls.reshape(-1)))
+
+
+def with_lifetime(level: Level, lifetime: int) -> Level:
+    return level.replace(lifetime=jnp.int32(lifetime))

@@ -4,7 +4,12 @@
     validation_NNN   validation levels: the same distribution under `VALIDATION_SEED`
                      (they choose checkpoints; nothing is reported on them)
     NAME@LAYOUT      a handcrafted level at a layout seed (a plain NAME is layout 0)
-    maze_NNN         a perfect 13×13 maze (`groove_core.envs.mazes`)
+    maze_NNN         a perfect 13×13 maze (`groove_core.envs.mazes`), generator 0
+    maze_gG_NNN      maze NNN of generator G (a set of its own: `maze_g1_000` … is not `maze_000`)
+    maze7_gG_NNN     a perfect 7×7 maze of generator G
+    openmaze_gG_NNN  maze_gG_NNN's start and objects on an open 13×13 grid (no maze walls)
+    maze150_gG_NNN   maze_gG_NNN at the training lifetime (150 updates instead of 1000)
+    KIND[_gG]:N      a maze set in a list of names: its first N levels (``maze_g1:64``)
 
 Level i of a set is a fixed function of its name and the distribution (default
 `HELDOUT_DIST`, the public code's; a training run's validation uses its own), never of
@@ -14,6 +19,7 @@ how many levels are asked for.
 from __future__ import annotations
 
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -59,8 +65,44 @@ def validation_name(i: int) -> str:
     return f"validation_{i:03d}"
 
 
-def maze_name(i: int) -> str:
-    return f"maze_{i:03d}"
+MAZE_KINDS = ("maze", "maze7", "openmaze", "maze150")
+_MAZE = re.compile(r"(maze|maze7|openmaze|maze150)(?:_g(\d{1,9}))?_(\d{1,9})")
+
+
+def maze_name(i: int, generator: int = 0, kind: str = "maze") -> str:
+    if kind not in MAZE_KINDS:
+        raise ValueError(f"unknown maze kind {kind!r}; choose from {', '.join(MAZE_KINDS)}")
+    return f"{kind}_{i:03d}" if generator == 0 else f"{kind}_g{generator}_{i:03d}"
+
+
+def maze_parts(name: str) -> tuple[str, int, int] | None:
+    """``"openmaze_g1_007"`` → ``("openmaze", 1, 7)``; None for a name that is no maze."""
+    m = _MAZE.fullmatch(name)
+    return (m.group(1), int(m.group(2) or 0), int(m.group(3))) if m else None
+
+
+def maze_group(name: str) -> tuple[str, ...] | None:
+    """A whole maze set by its prefix and count: ``"maze_g1:64"`` → maze_g1_000 … maze_g1_063."""
+    prefix, sep, count = name.partition(":")
+    parts = maze_parts(prefix + "_0") if sep and count.isdigit() else None
+    if parts is None or int(count) < 1:
+        return None
+    return tuple(maze_name(i, parts[1], parts[0]) for i in range(int(count)))
+
+
+def maze_of(name: str):
+    """The `Level` of a maze name (`maze_parts`)."""
+    from groove_core.envs import mazes
+
+    kind, generator, i = maze_parts(name)
+    if kind == "maze7":
+        return mazes.maze_level(i, size=7, generator=generator)
+    level = mazes.maze_level(i, generator=generator)
+    if kind == "openmaze":
+        return mazes.open_level(level)
+    if kind == "maze150":
+        return mazes.with_lifetime(level, mazes.TRAINING_LIFETIME)
+    return level
 
 
 LEVEL_SETS = {"heldout": HELDOUT_SEED, "validation": VALIDATION_SEED}
@@ -85,10 +127,8 @@ def gridworld_level(name: str, dist: LevelDistribution | None = None):
     """The `Level` of a Grid-World suite name: ``heldout_NNN`` / ``validation_NNN`` from
     ``dist`` (default `HELDOUT_DIST`, the public code's) under the set's own seed;
     ``NAME@LAYOUT`` a handcrafted level at a layout seed (a plain name is layout 0)."""
-    if name.startswith("maze_") and name[5:].isdigit():
-        from groove_core.envs.mazes import maze_level
-
-        return maze_level(int(name[5:]))
+    if maze_parts(name):
+        return maze_of(name)
     found = set_index(name)
     if found is not None:
         which, i = found

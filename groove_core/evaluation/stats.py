@@ -55,6 +55,18 @@ def a2c_normalized(returns, a2c_return, random_return, min_gap: float = 1e-6):
     return np.where(gap > min_gap, out, np.nan)
 
 
+def optimal_normalized(returns, optimal_return, random_return, min_gap: float = 1e-6):
+    """(R − R_random) / (V* − R_random), V* the level's DP optimum: 1 is optimal, 0 is
+    random. Needs no antagonist, so a level where A2C barely beats random does not blow up;
+    NaN only where the optimum itself does not beat random (nothing to learn)."""
+    returns, optimal_return, random_return = (np.asarray(x, np.float64) for x in (returns, optimal_return,
+                                                                                  random_return))
+    gap = optimal_return - random_return
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = (returns - random_return) / gap
+    return np.where(gap > min_gap, out, np.nan)
+
+
 def aggregate(scores: np.ndarray, reps: int = 2000, seed: int = 0, ci: float = 0.95) -> dict:
     """IQM, mean, median and optimality gap of ``scores [runs, tasks]`` with 95 % CIs.
 

@@ -44,12 +44,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from groove_core.agents.networks import make_agent
+from groove_core.envs import optimal
 from groove_core.envs.levels import LevelDistribution
 from groove_core.evaluation import stats
 from groove_core.evaluation.level_sets import (  # noqa: F401  (the suite's names, re-exported)
     HANDCRAFTED, HANDCRAFTED_LAYOUTS, HELDOUT_DIST, HELDOUT_SEED, LEVEL_SETS, NUM_HELDOUT, VALIDATION_SEED,
     is_layout_name, set_index, gridworld_env, gridworld_level, handcrafted_layouts, heldout_name, layout_name,
-    layout_spread, maze_name, split_layout, validation_name,
+    layout_spread, maze_group, maze_name, maze_parts, split_layout, validation_name,
 )
 from groove_core.evaluation.train import Trainer
 from groove_core.rules.a2c import A2C
@@ -116,9 +117,8 @@ class Suite:
         groups = {"heldout": known[:num_heldout], "handcrafted": handcrafted_layouts()} if self.name == "gridworld" else {}
         out: list[str] = []
         for name in names:
-            for n in groups.get(name, (name,)):
-                if n not in known and not (self.name == "gridworld" and (is_layout_name(n) or n in HANDCRAFTED or n.startswith("validation_") and set_index(n)
-                                                   or n.startswith("maze_") and n[5:].isdigit())):
+            for n in groups.get(name) or (maze_group(name) if self.name == "gridworld" else None) or (name,):
+                if n not in known and not (self.name == "gridworld" and _named_level(n)):
                     raise ValueError(f"unknown {self.name} environment {n!r}; {self._choices(known)}")
                 if n not in out:
                     out.append(n)
@@ -127,7 +127,8 @@ class Suite:
     def _choices(self, known) -> str:
         if self.name == "gridworld":
             return (f"choose heldout_000 … {heldout_name(len(known) - len(handcrafted_layouts()) - 1)}, "
-                    f"{', '.join(HANDCRAFTED)} (or NAME@LAYOUT), heldout or handcrafted")
+                    f"{', '.join(HANDCRAFTED)} (or NAME@LAYOUT), heldout or handcrafted, a maze (maze_007, "
+                    f"maze_g1_007, maze7_g1_007, openmaze_g1_007, maze150_g1_007) or a maze set (maze_g1:64)")
         if self.name == "atari":
             return "choose a snake_case game of the Atari-57 table, e.g. breakout, ms_pacman"
         return f"choose from {', '.join(known)}"
@@ -138,6 +139,12 @@ class Suite:
             num_envs=self.num_envs if num_envs is None else num_envs,
             eval_episodes=eval_episodes,
         )
+
+
+def _named_level(name: str) -> bool:
+    """A Grid-World level named outside the suite's default list."""
+    return bool(is_layout_name(name) or name in HANDCRAFTED or name.startswith("validation_") and set_index(name)
+                or maze_parts(name))
 
 
 SUITE_SPECS = {
@@ -331,6 +338,18 @@ def normalize(suite: str, env_name: str, returns, baseline: Baseline | None = No
     if baseline is None:
         raise ValueError(f"{suite} scores need an A2C baseline for {env_name!r}")
     return stats.a2c_normalized(returns, baseline.a2c_return, baseline.random_return)
+
+
+_optimal_return = jax.jit(optimal.optimal_return)
+
+
+def optimal_return(name: str, dist: LevelDistribution | None = None) -> float | None:
+    """V* of a Grid-World level: the DP optimum's expected episodic return from its start,
+    the ceiling of the antagonist-free normalisation (`stats.optimal_normalized`); None for
+    a name that is no level of the suite (a test's stand-in)."""
+    if not (set_index(name) or _named_level(name)):
+        return None
+    return float(_optimal_return(gridworld_level(name, dist)))
 
 
 def fraction_below(scores_by_env: dict[str, np.ndarray], threshold: float = 0.75) -> dict[str, Any]:

@@ -49,6 +49,13 @@ def suite_result(req: SuiteRequest, outcomes: dict[str, EnvOutcome], baselines: 
         }
         if b is not None:
             entry["a2c_return"], entry["random_return"] = b.a2c_return, b.random_return
+        v_star = suites.optimal_return(name, req.level_dist) if req.suite == "gridworld" else None
+        if v_star is not None:
+            # The antagonist-free normalisation beside A2C's: (R − R_random) / (V* − R_random).
+            entry["optimal_return"] = v_star
+            if b is not None:
+                entry["normalized_optimal"] = stats.optimal_normalized(o.returns, entry["optimal_return"],
+                                                                       b.random_return).tolist()
         envs[name] = entry
     matrix = np.stack([scores[n] for n in req.envs], axis=1)  # [seeds, envs]
     agg = stats.aggregate(matrix, reps=reps)
