@@ -142,11 +142,38 @@ def evaluate(out: pathlib.Path, arm: str, seed: int, plan: dict) -> None:
     reqs = requests(job, plan)
     cache = BaselineCache(out / "baselines")
     for name in todo:
+        info = {"method": arm, "checkpoint": "best",
+                "source": {"arm": arm, "run": f"{arm}-{seed}", "seed": seed, "step": source.step, "run_id": source.run_id}}
         result = metatest.run_metatest([reqs[name]], source.rule, source.eta, metatest.InProcessExecutor(), cache,
-                                       reps=500)[reqs[name].suite]
+                                       reps=500, info=info)[reqs[name].suite]
         result["selected_step"] = source.step
         result["commit"] = _commit()
         metatest.write_json(d / f"{name}.json", result)
+
+
+def relabel(out: pathlib.Path) -> list[str]:
+    """Name each run's arm, run and step in its result files, from the campaign's own record
+    (``trained.json``): results written before `evaluate` passed them all said method
+    "lpg", so a file alone could not tell GROOVE's runs from LPG's. Idempotent."""
+    from services import metatest
+
+    changed = []
+    for d in sorted((out / "runs").iterdir()):
+        trained = json.loads((d / "trained.json").read_text())
+        arm, seed = trained["arm"], trained["seed"]
+        curves = json.loads((d / "curves.json").read_text()) if (d / "curves.json").exists() else {}
+        for f in sorted(d.glob("*.json")):
+            if f.name in ("trained.json", "curves.json"):
+                continue
+            r = json.loads(f.read_text())
+            source = {"arm": arm, "run": f"{arm}-{seed}", "seed": seed, "step": r.get("selected_step"),
+                      "run_id": curves.get("run_id"), "train_commit": trained["commit"],
+                      "eta_sha256": None, "eta": "not kept: the checkpoint was local and is gone"}
+            if r.get("method") != arm or r.get("source") != source:
+                r.update(method=arm, checkpoint="best", source=source)
+                metatest.write_json(f, r)
+                changed.append(str(f))
+    return changed
 
 
 def task_scores(result: dict) -> dict[str, float]:
@@ -273,8 +300,12 @@ def main(argv=None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--arms", default=DEFAULT_ARMS)
     p.add_argument("--tiny", action="store_true", help="the whole pipeline at toy sizes")
+    p.add_argument("--relabel", action="store_true", help="name the arm, run and step in existing results, and stop")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
+    if args.relabel:
+        print(json.dumps({"relabelled": len(relabel(out))}))
+        return
     out.mkdir(parents=True, exist_ok=True)
     (out / ".gitignore").write_text(GITIGNORE)
     os.environ.setdefault("GROOVE_HOME", str(out.resolve() / "home"))

@@ -18,6 +18,7 @@ Matrices are ``[runs, tasks]`` of normalised scores. Host-side numpy, scipy and 
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy import stats as sps
@@ -124,8 +125,10 @@ def permutation_p(x: np.ndarray, y: np.ndarray, alternative: str = "greater", se
 
 
 def welch(x: np.ndarray, y: np.ndarray, alternative: str = "greater") -> dict:
-    res = sps.ttest_ind(np.asarray(x, np.float64), np.asarray(y, np.float64), equal_var=False,
-                        alternative=alternative)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # scipy's warning for (near-)constant samples
+        res = sps.ttest_ind(np.asarray(x, np.float64), np.asarray(y, np.float64), equal_var=False,
+                            alternative=alternative)
     return {"t": float(res.statistic), "df": float(res.df), "p": float(res.pvalue), "alternative": alternative}
 
 
@@ -142,7 +145,8 @@ def compare(a: np.ndarray, b: np.ndarray, reps: int = 5000, seed: int = 0, ci: f
     Per aggregate: each arm's value and run-level interval, and the difference a − b with
     the interval from resampling each arm's runs independently. The tests take each run's
     own aggregate as one observation: the exact permutation test (one-sided by
-    ``alternative``) and Welch's t. ``fails_more``: how many more levels (%) ``b`` has under
+    ``alternative``) and Welch's t; with one run in an arm there are no intervals or tests
+    (None), only the values. ``fails_more``: how many more levels (%) ``b`` has under
     75 % than ``a``, with its run-level interval.
     """
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -157,7 +161,7 @@ def compare(a: np.ndarray, b: np.ndarray, reps: int = 5000, seed: int = 0, ci: f
                                                                                                     alternative)
         xa, xb = per_run(a, name), per_run(b, name)
         entry = {"value": diff(a, b), "ci": _bootstrap(a, b, fn=diff, reps=reps, seed=seed, ci=ci) if both else None,
-                 "permutation": permutation_p(xa, xb, alt, seed)}
+                 "permutation": permutation_p(xa, xb, alt, seed) if both else None}
         entry["welch"] = welch(xa, xb, alt) if both else None
         out["difference"][name] = entry
     share_a, share_b = share_below_75(a), share_below_75(b)

@@ -6,14 +6,17 @@
 Each input is a metatest JSON file (one suite's result, or ``--suite all``'s object of
 them) or the MLflow run id of a metatest run (its ``metatest/metatest.json`` artifact).
 Inputs are grouped into methods by ``--labels`` (one per input) or else by each
-result's ``method``: the runs of one method (e.g. GROOVE meta-trained with several
-seeds) are stacked, so the stratified bootstrap resamples all of their agent seeds
-together within each task. Methods are compared on the tasks every input has and every
-method can normalise.
+result's arm (``source.arm`` where the result names one, else its ``method``). Each input
+is one meta-training run. Methods are compared on the tasks every input has and every
+method can normalise: a task one method cannot score is dropped for all, and listed.
 
-Prints, per suite, IQM, mean, median and optimality gap with 95 % CIs per method and
-on how many tasks each method's mean score beats the others' (the paper's "39 of 57
-games"); writes a PNG per suite (aggregate intervals above, per-task bars below).
+Prints, per suite, IQM, mean, median and optimality gap with rliable's stratified 95 % CIs
+per method (labelled *within-run*: they resample agent seeds within each task, the spread
+of one run's evaluation), and on how many tasks each method's mean score beats the
+others' (the paper's "39 of 57 games"). When two methods have two or more runs each, the
+comparison that matters between arms follows: whole runs resampled (`run_stats`), the
+difference's interval, the exact permutation test and Welch's t over per-run IQMs.
+Writes a PNG per suite (aggregate intervals above, per-task bars below).
 """
 
 from __future__ import annotations
@@ -85,12 +88,17 @@ def load_input(ref: str, uri: str | None = None) -> dict[str, dict]:
     return _suites_of(payload, ref)
 
 
+def arm_of(result: dict, i: int = 0) -> str:
+    """The arm a result belongs to: what its source names, else its method."""
+    return str((result.get("source") or {}).get("arm") or result.get("method") or f"input{i}")
+
+
 def group(inputs: list[dict[str, dict]], labels: list[str] | None) -> dict[str, dict[str, list[dict]]]:
     """suite -> method -> results (in input order)."""
     out: dict[str, dict[str, list[dict]]] = {}
     for i, per_suite in enumerate(inputs):
         for suite, result in per_suite.items():
-            method = labels[i] if labels else str(result.get("method") or f"input{i}")
+            method = labels[i] if labels else arm_of(result, i)
             out.setdefault(suite, {}).setdefault(method, []).append(result)
     return out
 
@@ -142,9 +150,21 @@ def compare_suite(methods: dict[str, list[dict]], reps: int = 2000) -> dict:
             pa, pb = np.array(out["methods"][a]["per_task"]), np.array(out["methods"][b]["per_task"])
             out["wins"][f"{a} vs {b}"] = {"wins": int(np.sum(pa > pb + TIE)), "ties": int(np.sum(np.abs(pa - pb) <= TIE)),
                                           "of": len(tasks)}
+    if len(names) == 2 and all(len(methods[m]) >= 2 for m in names):
+        out["between_runs"] = between_runs(methods, common, keep, names)
     settings = {(r.get("updates"), r.get("num_envs"), r.get("eval_episodes")) for r in results}
     out["mixed_budgets"] = len(settings) > 1
     return out
+
+
+def between_runs(methods: dict[str, list[dict]], common: list[str], keep: np.ndarray, names: list[str]) -> dict:
+    """The first method against the second with the run as the unit: each input's agent
+    seeds averaged per task, one row per run."""
+    from groove_core.evaluation import run_stats
+
+    a, b = ([np.nanmean(_scores(r, common)[:, keep], axis=0) for r in methods[m]] for m in names)
+    c = run_stats.compare(np.stack(a), np.stack(b))
+    return {"arms": names, **c}
 
 
 def format_comparison(c: dict) -> str:
@@ -155,7 +175,8 @@ def format_comparison(c: dict) -> str:
         return f"{v:6.3f} [{ci[0]:6.3f}, {ci[1]:6.3f}]" if math.isfinite(v) else f"{'—':>24}"
 
     head = f"{'method':<{width}} {'runs':>4} {'seeds':>5}  " + "  ".join(f"{k:<24}" for k in AGGREGATES)
-    lines = [f"{c['suite']}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs)", head, "-" * len(head)]
+    lines = [f"{c['suite']}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs: the spread within runs)", head,
+             "-" * len(head)]
     for m, v in c["methods"].items():
         lines.append(f"{m:<{width}} {v['runs']:>4} {v['seeds']:>5}  " + "  ".join(f"{cell(m, k):<24}" for k in AGGREGATES))
     for pair, w in c["wins"].items():
@@ -163,7 +184,20 @@ def format_comparison(c: dict) -> str:
         lines.append(f"{a} beats {b} on {w['wins']} of {w['of']} tasks (ties {w['ties']})")
     if c["dropped_tasks"]:
         lines.append(f"left out (not normalisable for every method): {', '.join(c['dropped_tasks'])}")
+    if "between_runs" in c:
+        lines += _format_between_runs(c["between_runs"])
     return "\n".join(lines)
+
+
+def _format_between_runs(r: dict) -> list[str]:
+    a, b = r["arms"]
+    ci = lambda x: f"[{x[0]:.3f}, {x[1]:.3f}]" if x else "n/a"  # noqa: E731
+    d = r["difference"]["iqm"]
+    return [f"between runs ({r['a']['runs']} against {r['b']['runs']}; whole runs resampled, 95% CIs):",
+            f"  IQM {a} {r['a']['iqm']:.3f} {ci(r['a']['iqm_ci'])}, {b} {r['b']['iqm']:.3f} {ci(r['b']['iqm_ci'])}",
+            f"  difference {d['value']:+.3f} {ci(d['ci'])}; one-sided permutation p = {d['permutation']['p']:.4f} "
+            f"({'exact' if d['permutation']['exact'] else 'Monte Carlo'}, {d['permutation']['permutations']} splits), "
+            f"Welch p = {d['welch']['p']:.4f}"]
 
 
 def plot_comparison(c: dict, path: Path) -> Path:

@@ -121,3 +121,28 @@ def test_not_a_result_and_no_shared_task(tmp_path):
     assert code == 2 and "not a groove metatest result" in err
     code, _, err = cli(a, b, "--out", str(tmp_path / "x.png"))
     assert code == 2 and "share no environment" in err
+
+
+def test_results_group_by_their_arm_and_runs_are_compared_as_runs(tmp_path):
+    # The first campaign's files all said method "lpg"; the arm in their source decides.
+    def run(arm, offset):
+        r = result("lpg", {t: [offset + i * 0.1, offset + i * 0.1] for i, t in enumerate("abcd")})
+        r["source"] = {"arm": arm, "run": f"{arm}-{offset}"}
+        return r
+
+    paths = [write(tmp_path, f"{arm}{k}.json", run(arm, off))
+             for arm, offsets in (("groove", (1.0, 1.2)), ("lpg", (0.2, 0.4))) for k, off in enumerate(offsets)]
+    out_json = tmp_path / "c.json"
+    code, out, err = cli(*paths, "--out", str(tmp_path / "c.png"), "--json", str(out_json))
+    assert code == 0, err
+    c = json.loads(out_json.read_text())["minatar"]
+    assert set(c["methods"]) == {"groove", "lpg"} and c["methods"]["groove"]["runs"] == 2
+    between = c["between_runs"]
+    assert between["arms"] == ["groove", "lpg"]
+    assert between["a"]["iqm_per_run"] == pytest.approx([1.15, 1.35])
+    d = between["difference"]["iqm"]
+    # IQM over all 8 (run, task) scores: groove's middle four 1.2, 1.2, 1.3, 1.3; lpg's 0.4, 0.4, 0.5, 0.5.
+    assert d["value"] == pytest.approx(1.25 - 0.45)
+    # 2 against 2 fully apart: the smallest exact p, 1 / C(4, 2).
+    assert d["permutation"]["p"] == pytest.approx(1 / 6) and d["permutation"]["exact"]
+    assert "between runs (2 against 2" in out and "permutation p = 0.1667" in out
