@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from groove_core.envs import mazes
 from groove_core.envs.gridworld import GridWorld
 from groove_core.envs.levels import HANDCRAFTED_SPECS, LevelDistribution, gridworld_for, handcrafted_level
 from groove_core.evaluation import heldout
@@ -92,8 +93,6 @@ def maze_group(name: str) -> tuple[str, ...] | None:
 
 def maze_of(name: str):
     """The `Level` of a maze name (`maze_parts`)."""
-    from groove_core.envs import mazes
-
     kind, generator, i = maze_parts(name)
     if kind == "maze7":
         return mazes.maze_level(i, size=7, generator=generator)

@@ -340,16 +340,19 @@ def normalize(suite: str, env_name: str, returns, baseline: Baseline | None = No
     return stats.a2c_normalized(returns, baseline.a2c_return, baseline.random_return)
 
 
-_optimal_return = jax.jit(optimal.optimal_return)
+_optimal_return = jax.jit(optimal.optimal_return, static_argnums=(1, 2))
 
 
+@functools.lru_cache(maxsize=1024)
 def optimal_return(name: str, dist: LevelDistribution | None = None) -> float | None:
     """V* of a Grid-World level: the DP optimum's expected episodic return from its start,
     the ceiling of the antagonist-free normalisation (`stats.optimal_normalized`); None for
-    a name that is no level of the suite (a test's stand-in)."""
+    a name that is no level of the suite (a test's stand-in). A level is a fixed function
+    of (name, dist), so its V* is computed once per process, however often a run validates."""
     if not (set_index(name) or _named_level(name)):
         return None
-    return float(_optimal_return(gridworld_level(name, dist)))
+    env = gridworld_env(name, dist)  # the DP over the env's own table, as the learner phase's
+    return float(_optimal_return(gridworld_level(name, dist), env.table_size, env.table_objects))
 
 
 def fraction_below(scores_by_env: dict[str, np.ndarray], threshold: float = 0.75) -> dict[str, Any]:
