@@ -56,7 +56,6 @@ from env_throughput import emit  # noqa: E402
 def measure(n: int, args) -> None:
     from groove_core.metatrain import trainer_for
     from services.config import job as config
-    from services.training import faults
     from services.training.coordinator import _Window
     from services.training.ray_engine import RayEngine
 
@@ -78,7 +77,7 @@ def measure(n: int, args) -> None:
         window = _Window(engine.trainer.transitions_per_step())
         log = queue.Queue()  # stands in for the tracker's queue
         step_s, learner_s, phases = [], [], {}
-        stats0 = faults.call_buffer(engine, "stats")
+        stats0 = engine.workers.call_buffer("stats")
         for _ in range(args.steps):
             t0 = time.perf_counter()
             metrics = engine.step()
@@ -88,7 +87,7 @@ def measure(n: int, args) -> None:
             learner_s.append(engine.timings["learner_max"])
             for k, v in engine.timings.items():
                 phases[k] = phases.get(k, 0.0) + v  # a phase a step skipped counts 0
-        stats1 = faults.call_buffer(engine, "stats")
+        stats1 = engine.workers.call_buffer("stats")
         waits = stats1["scorer/waits"] - stats0["scorer/waits"]
         wait_s = stats1["scorer/wait_s"] - stats0["scorer/wait_s"]
     finally:

@@ -21,6 +21,11 @@
   was declared dead dies with it and is replaced again.
 Fault-path keys are the current key folded with a count of faults: not part of the
 uninterrupted run's key stream.
+
+`Workers` holds all of it: the learner actors, the buffer actor, the calls in flight on
+them, the restarts waiting for the learners, and the `FaultLog`. Every call on an actor
+goes through it, so a death is noted and recovered in one place, and the engine only
+composes the phases.
 """
 
 from __future__ import annotations
@@ -88,142 +93,216 @@ def kill(actor) -> None:
         pass
 
 
-def answers(engine, refs: list) -> dict:
-    """``{learner index: its answer}`` for the learners that answered; the others are noted dead."""
-    import ray
+class Workers:
+    """N learner actors of ``per_learner`` rows each and one buffer actor, with what their
+    recovery needs: the last checkpoint's buffer and cache (``saved``, in the object store),
+    the id counter, the buffer's stats and the current step key (``key``: the engine sets it
+    as its step commits). ``new_learner(i, cpus)`` and ``new_buffer(cpus)`` start actors
+    (``cpus`` None: the run's own share)."""
 
-    got = {}
-    for i, ref in enumerate(refs):
-        try:
-            got[i] = ray.get(ref)
-        except lost_errors():
-            engine.faults.dead.add(i)
-    return got
+    def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float):
+        import ray
 
+        self._new_learner, self._new_buffer = new_learner, new_buffer
+        self.per_learner, self.cpu_share = per_learner, cpu_share
+        self.learners = [new_learner(i, None) for i in range(num_learners)]
+        self.buffer = new_buffer(None)
+        ray.get([a.ready.remote() for a in (*self.learners, self.buffer)])
+        self.pending: list[tuple[int, object]] = []  # (learner index, or -1: the buffer; ref)
+        self.restarts = None  # ObjectRef of the last curriculum phase's Restarts, or None
+        self.log = FaultLog()
+        self.key = None
+        self.next_id = 0
+        self.buffer_stats: dict = {}
+        self.saved, self.saved_step = None, -1
 
-def dead_rows(engine) -> tuple[list[int], np.ndarray]:
-    """The learners noted dead, and the global rows they held (lost rows)."""
-    dead = sorted(engine.faults.dead)
-    rows = [engine.rows_of(i) for i in dead]
-    return dead, np.concatenate(rows) if rows else np.zeros(0, np.int32)
+    @property
+    def num_rows(self) -> int:
+        return len(self.learners) * self.per_learner
 
+    def rows_of(self, i: int) -> np.ndarray:
+        return np.arange(i * self.per_learner, (i + 1) * self.per_learner, dtype=np.int32)
 
-def wait(engine) -> None:
-    """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
-    import ray
+    # -- state ----------------------------------------------------------------------------
 
-    pending, engine.pending = engine.pending, []
-    buffer_died = False
-    for who, ref in pending:
-        try:
-            ray.get(ref)
-        except lost_errors():
-            if who < 0:
-                buffer_died = True
-            else:
-                engine.faults.dead.add(who)
-    if buffer_died:
-        restore_buffer(engine)
+    def start(self, lifetimes, buffer, cache, next_id: int, step: int, key) -> None:
+        """Hand every learner its rows of ``lifetimes`` (host arrays) and the buffer its state."""
+        import ray
 
+        self.restarts, self.next_id, self.key = None, next_id, key
+        ray.get([lr.set_lifetimes.remote(jax.tree.map(lambda a, i=i: a[self.rows_of(i)], lifetimes))
+                 for i, lr in enumerate(self.learners)] + [self.buffer.set_state.remote(buffer, cache)])
+        self.save(jax.device_get((buffer, cache)), step)
+        self.buffer_stats = ray.get(self.buffer.stats.remote())
 
-def call_buffer(engine, method: str, *args):
-    """A call on the buffer actor; if it has died, recreate it and call again."""
-    import ray
+    def save(self, buffer_and_cache, step: int) -> None:
+        """What a dead buffer is restored from: the last checkpoint's buffer and cache."""
+        import ray
 
-    while True:
-        try:
-            return ray.get(getattr(engine.buffer, method).remote(*args))
-        except lost_errors():
-            restore_buffer(engine)
+        self.saved, self.saved_step = ray.put(buffer_and_cache), step
 
+    def close(self) -> None:
+        for a in (*self.learners, self.buffer):
+            kill(a)
 
-def curriculum_call(engine, key, antagonist_key, lost_rows, ended_refs):
-    """The buffer's one call of a step: ``(Restarts ref, report)``. The `Ended` objects
-    go from the learners to the buffer by reference; the `Restarts` stay in the object
-    store for the learners. A buffer that died is restored and the call made again."""
-    import ray
+    # -- calls ----------------------------------------------------------------------------
 
-    while True:
-        restarts, report = engine.buffer.curriculum_step.options(num_returns=2).remote(
-            key, antagonist_key, lost_rows, *ended_refs
-        )
-        try:
-            return restarts, ray.get(report)
-        except lost_errors():
-            restore_buffer(engine)
+    def step_learners(self, eta_ref, key) -> list[tuple]:
+        """Every learner's meta-step on its rows, the waiting restarts applied first:
+        ``[(summary ref, Ended ref)]`` in learner order, not waited for."""
+        calls = [lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts) for lr in self.learners]
+        self.restarts = None
+        return calls
 
+    def answers(self, refs: list) -> dict:
+        """``{learner index: its answer}`` for the learners that answered; the others are noted dead."""
+        import ray
 
-def replace_learners(engine, dead, restarts) -> None:
-    """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
-    (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
-    free now."""
+        got = {}
+        for i, ref in enumerate(refs):
+            try:
+                got[i] = ray.get(ref)
+            except lost_errors():
+                self.log.dead.add(i)
+        return got
 
-    cpus = placement.replacement_share(len(dead), engine.cpu_share)
-    for i in dead:
-        kill(engine.learners[i])
-        engine.learners[i] = engine.new_learner(i, cpus)
-        engine.pending.append((i, engine.learners[i].start_fresh.remote(restarts)))
-        engine.faults.learners_replaced += 1
-        engine.faults.dead.discard(i)
+    def dead_rows(self) -> tuple[list[int], np.ndarray]:
+        """The learners noted dead, and the global rows they held (lost rows)."""
+        dead = sorted(self.log.dead)
+        rows = [self.rows_of(i) for i in dead]
+        return dead, np.concatenate(rows) if rows else np.zeros(0, np.int32)
 
+    def flush_restarts(self) -> None:
+        """Apply the restarts waiting for the next meta-step now (a snapshot reads rows)."""
+        if self.restarts is not None:
+            self.pending += [(i, lr.restart.remote(self.restarts)) for i, lr in enumerate(self.learners)]
+            self.restarts = None
 
-def recover_learners(engine) -> None:
-    """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
-    and onto new actors."""
-    dead, lost = dead_rows(engine)
-    k = jax.random.fold_in(engine.held.key, 0x5EED0000 + engine.faults.learners_replaced)
-    k_curriculum, k_antagonist = (np.asarray(x) for x in jax.random.split(k))
-    restarts, report = curriculum_call(engine, k_curriculum, k_antagonist, lost, [])
-    engine.next_id = max(engine.next_id, report["next_id"])
-    replace_learners(engine, dead, restarts)
-    engine.faults.lost_between += int(lost.size)
+    def wait(self) -> None:
+        """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
+        import ray
 
+        pending, self.pending = self.pending, []
+        buffer_died = False
+        for who, ref in pending:
+            try:
+                ray.get(ref)
+            except lost_errors():
+                if who < 0:
+                    buffer_died = True
+                else:
+                    self.log.dead.add(who)
+        if buffer_died:
+            self.restore_buffer()
 
-def gather_lifetimes(engine) -> list:
-    """Every learner's rows (restarts applied), replacing learners found dead first."""
-    while True:
-        engine.flush_restarts()
-        wait(engine)
-        if engine.faults.dead:
-            recover_learners(engine)
-            continue
-        parts = answers(engine, [lr.lifetimes.remote() for lr in engine.learners])
-        if not engine.faults.dead:
-            return [parts[i] for i in sorted(parts)]
+    def call_buffer(self, method: str, *args):
+        """A call on the buffer actor; if it has died, recreate it and call again."""
+        import ray
 
+        while True:
+            try:
+                return ray.get(getattr(self.buffer, method).remote(*args))
+            except lost_errors():
+                self.restore_buffer()
 
-def restore_buffer(engine) -> None:
-    """Recreate the buffer actor from the last checkpoint's buffer and cache, with the
-    in-flight record of the rows the learners hold now; again if the new one dies too."""
-    while True:
-        try:
-            return _restore_buffer(engine)
-        except lost_errors():  # the new actor went too (e.g. placed on a node not yet declared dead)
-            pass
+    def curriculum(self, key, antagonist_key, ended_refs, dead, lost_rows) -> dict:
+        """The buffer's one call of a step: the curriculum phase on the `Ended` objects
+        (by reference: they go from the learners to the buffer) and ``lost_rows``, the rows
+        of the learners in ``dead``; its `Restarts` stay in the object store for the
+        learners' next call, and those learners are replaced with their rows fresh from
+        them. Returns the buffer's report. A buffer that died is restored and the call made
+        again (a learner found dead then is left for the next recovery: its rows were not
+        handed new levels)."""
+        import ray
 
+        while True:
+            restarts, report = self.buffer.curriculum_step.options(num_returns=2).remote(
+                key, antagonist_key, lost_rows, *ended_refs
+            )
+            try:
+                report = ray.get(report)
+                break
+            except lost_errors():
+                self.restore_buffer()
+        self.restarts = restarts
+        self.next_id = max(self.next_id, report["next_id"])
+        self.replace(dead, restarts)
+        return report
 
-def _restore_buffer(engine) -> None:
-    import ray
+    # -- recovery -------------------------------------------------------------------------
 
-    kill(engine.buffer)
-    engine.buffer = engine.new_buffer(placement.replacement_share(1, engine.cpu_share))
-    engine.pending = [(who, ref) for who, ref in engine.pending if who >= 0]  # the dead actor's calls
-    engine.faults.buffer_restores += 1
-    engine.faults.scorers_replaced_before += engine.buffer_stats.pop("scorer/replaced", 0)  # once, if retried
-    engine.faults.buffer_restored_from = engine.saved_step
-    engine.flush_restarts()
-    wait(engine)
-    size = engine.trainer.cfg.num_lifetimes
-    live_ids = np.full(size, -1, np.int32)
-    levels = None
-    live = answers(engine, [lr.live.remote() for lr in engine.learners])  # a dead one's rows restart as lost rows
-    for i, (ids, lv) in sorted(live.items()):
-        rows = engine.rows_of(i)
-        live_ids[rows] = ids
-        if levels is None:
-            levels = jax.tree.map(lambda a: np.repeat(np.asarray(a)[:1], size, 0), lv)
-        for leaf, part in zip(jax.tree.leaves(levels), jax.tree.leaves(lv)):
-            leaf[rows] = part
-    k = np.asarray(jax.random.fold_in(engine.held.key, 0x0B0F0000 + engine.faults.buffer_restores))
-    ray.get(engine.buffer.restore.remote(engine.saved, live_ids, levels, engine.next_id, k))
-    engine.buffer_stats = ray.get(engine.buffer.stats.remote())
+    def replace(self, dead, restarts) -> None:
+        """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
+        (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
+        free now."""
+        cpus = placement.replacement_share(len(dead), self.cpu_share)
+        for i in dead:
+            kill(self.learners[i])
+            self.learners[i] = self._new_learner(i, cpus)
+            self.pending.append((i, self.learners[i].start_fresh.remote(restarts)))
+            self.log.learners_replaced += 1
+            self.log.dead.discard(i)
+
+    def recover_learners(self) -> None:
+        """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
+        and onto new actors."""
+        dead, lost = self.dead_rows()
+        k = jax.random.fold_in(self.key, 0x5EED0000 + self.log.learners_replaced)
+        k_curriculum, k_antagonist = (np.asarray(x) for x in jax.random.split(k))
+        self.curriculum(k_curriculum, k_antagonist, [], dead, lost)
+        self.log.lost_between += int(lost.size)
+
+    def gather_lifetimes(self) -> list:
+        """Every learner's rows (restarts applied), replacing learners found dead first."""
+        while True:
+            self.flush_restarts()
+            self.wait()
+            if self.log.dead:
+                self.recover_learners()
+                continue
+            parts = self.answers([lr.lifetimes.remote() for lr in self.learners])
+            if not self.log.dead:
+                return [parts[i] for i in sorted(parts)]
+
+    def restore_buffer(self) -> None:
+        """Recreate the buffer actor from the last checkpoint's buffer and cache, with the
+        in-flight record of the rows the learners hold now; again if the new one dies too."""
+        while True:
+            try:
+                return self._restore_buffer()
+            except lost_errors():  # the new actor went too (e.g. placed on a node not yet declared dead)
+                pass
+
+    def _restore_buffer(self) -> None:
+        import ray
+
+        kill(self.buffer)
+        self.buffer = self._new_buffer(placement.replacement_share(1, self.cpu_share))
+        self.pending = [(who, ref) for who, ref in self.pending if who >= 0]  # the dead actor's calls
+        self.log.buffer_restores += 1
+        self.log.scorers_replaced_before += self.buffer_stats.pop("scorer/replaced", 0)  # once, if retried
+        self.log.buffer_restored_from = self.saved_step
+        self.flush_restarts()
+        self.wait()
+        size = self.num_rows
+        live_ids = np.full(size, -1, np.int32)
+        levels = None
+        live = self.answers([lr.live.remote() for lr in self.learners])  # a dead one's rows restart as lost rows
+        for i, (ids, lv) in sorted(live.items()):
+            rows = self.rows_of(i)
+            live_ids[rows] = ids
+            if levels is None:
+                levels = jax.tree.map(lambda a: np.repeat(np.asarray(a)[:1], size, 0), lv)
+            for leaf, part in zip(jax.tree.leaves(levels), jax.tree.leaves(lv)):
+                leaf[rows] = part
+        k = np.asarray(jax.random.fold_in(self.key, 0x0B0F0000 + self.log.buffer_restores))
+        ray.get(self.buffer.restore.remote(self.saved, live_ids, levels, self.next_id, k))
+        self.buffer_stats = ray.get(self.buffer.stats.remote())
+
+    # -- counts ---------------------------------------------------------------------------
+
+    def counts(self) -> dict:
+        return self.log.counts(self.buffer_stats)
+
+    def metrics(self, lost_rows: int, answered: int) -> dict:
+        return self.log.metrics(lost_rows, answered, self.buffer_stats)

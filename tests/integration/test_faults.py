@@ -69,13 +69,13 @@ def test_killed_learner_is_replaced_and_its_step_averages_the_survivors(engine, 
     survivor, _ = worker.step(jax.device_get(before.eta), np.asarray(k_learn))
     want_eta = engine._apply(before.eta, before.opt_state, survivor["grad"], 2)[0]
 
-    old = engine.learners[0]
+    old = engine.workers.learners[0]
     pid = sigkill(old)
     m = engine.step()
 
     assert m["fault/learners_replaced"] == 1 and m["fault/lost_lifetimes"] == 2
     assert m["meta/skipped"] == 0
-    assert engine.learners[0] is not old and ray.get(engine.learners[0].pid.remote()) != pid
+    assert engine.workers.learners[0] is not old and ray.get(engine.workers.learners[0].pid.remote()) != pid
     for got, want in zip(jax.tree.leaves(engine.eta), jax.tree.leaves(want_eta)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
     # Survivors' own lifetimes ended as usual; the lost ones were not evaluated or counted.
@@ -99,11 +99,9 @@ def live_ids(engine) -> set:
     """The level ids the learners' rows hold (the last step's restarts applied)."""
     import ray
 
-    from services.training import faults
-
-    engine.flush_restarts()
-    faults.wait(engine)
-    return {int(i) for lr in engine.learners for i in ray.get(lr.live.remote())[0]}
+    engine.workers.flush_restarts()
+    engine.workers.wait()
+    return {int(i) for lr in engine.workers.learners for i in ray.get(lr.live.remote())[0]}
 
 
 def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
@@ -115,12 +113,12 @@ def test_killed_buffer_is_restored_from_the_last_checkpoint(engine):
         if live_ids(engine) - live_then:
             break
     assert live_ids(engine) - live_then
-    restores = engine.faults.buffer_restores
-    sigkill(engine.buffer)
+    restores = engine.workers.log.buffer_restores
+    sigkill(engine.workers.buffer)
     ended = int(engine.held.lifetimes_ended)
     for _ in range(8):  # lifetimes end and are scored against the restored cache
         m = engine.step()
-    assert engine.faults.buffer_restores == restores + 1 and m["fault/buffer_restores"] == restores + 1
+    assert engine.workers.log.buffer_restores == restores + 1 and m["fault/buffer_restores"] == restores + 1
     assert int(engine.held.lifetimes_ended) > ended
 
     state = engine.snapshot()
@@ -152,22 +150,20 @@ def test_scorers_run_below_the_critical_path(engine):
         return os.getpriority(os.PRIO_PROCESS, ray.get(actor.pid.remote()))
 
     # Ray starts its workers niced already (15 here); the kernel caps niceness at 19.
-    (base,) = {niceness(a) for a in (engine.buffer, *engine.learners)}
+    (base,) = {niceness(a) for a in (engine.workers.buffer, *engine.workers.learners)}
     assert {niceness(s) for s in engine.scorers} == {min(base + SCORER_NICENESS, 19)} and base < 19
 
 
 def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     sigkill(engine.scorers[0])
-    from services.training import faults
-
-    next_id = engine.next_id
+    next_id = engine.workers.next_id
     for _ in range(40):  # until a fresh level (a scoring job) was handed out
         engine.step()
-        if engine.next_id > next_id:
+        if engine.workers.next_id > next_id:
             break
-    assert engine.next_id > next_id
+    assert engine.workers.next_id > next_id
     state = engine.snapshot()  # every refresh applied: the dead scorer's jobs ran again
-    assert faults.call_buffer(engine, "stats")["scorer/replaced"] >= 1
+    assert engine.workers.call_buffer("stats")["scorer/replaced"] >= 1
     ids = np.asarray(state.lifetimes.level_ids)
     assert (np.asarray(antagonist_cache.lookup(state.cache, ids)[1]) > 0).all()
     # A buffer that dies takes the scorer it started in place of the dead one with it (it
@@ -175,7 +171,7 @@ def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
     # The run's count keeps what the lost buffer had counted, so it only grows.
     replaced = engine.step()["scorer/replaced"]
     assert replaced >= 1
-    sigkill(engine.buffer)
+    sigkill(engine.workers.buffer)
     counts = [engine.step()["scorer/replaced"] for _ in range(3)]
     engine.snapshot()  # every refresh applied: the successor's jobs ran
     counts.append(engine.step()["scorer/replaced"])
@@ -183,10 +179,10 @@ def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
 
 
 def test_learner_found_dead_at_a_snapshot_restarts_fresh(engine):
-    replaced = engine.faults.learners_replaced
-    sigkill(engine.learners[1])
+    replaced = engine.workers.log.learners_replaced
+    sigkill(engine.workers.learners[1])
     state = engine.snapshot()  # the checkpoint path finds it dead, replaces it, then reads
-    assert engine.faults.learners_replaced == replaced + 1
+    assert engine.workers.log.learners_replaced == replaced + 1
     assert np.array_equal(np.asarray(state.lifetimes.age)[2:4], [0, 0])
     assert (np.asarray(antagonist_cache.lookup(state.cache, state.lifetimes.level_ids)[1]) > 0).all()
     m = engine.step()  # reports the rows lost between steps, once
@@ -198,7 +194,7 @@ def test_non_finite_meta_gradient_is_skipped_and_counted(engine):
     import ray
 
     eta, opt, skipped = engine.eta, engine.held.opt_state, engine.skipped_total
-    ray.get(engine.learners[1].inject_fault.remote("nan_gradient"))
+    ray.get(engine.workers.learners[1].inject_fault.remote("nan_gradient"))
     m = engine.step()
     assert m["meta/skipped"] == 1 and m["meta/skipped_total"] == skipped + 1
     for a, b in zip(jax.tree.leaves((eta, opt)), jax.tree.leaves((engine.eta, engine.held.opt_state))):
@@ -263,7 +259,8 @@ def test_a_resumed_run_counts_faults_on_from_its_checkpoint(engine, job, tmp_pat
     checkpointer.wait()
     assert checkpointer.latest_meta()["fault_counts"] == counts
 
-    engine.faults.learners_replaced = engine.faults.buffer_restores = engine.faults.scorers_replaced_before = 0
+    log = engine.workers.log
+    log.learners_replaced = log.buffer_restores = log.scorers_replaced_before = 0
     assert Coordinator(job, checkpointer, engine=engine).start_from_checkpoint() == step
     m = engine.step()
     assert m["fault/learners_replaced"] >= counts["learners_replaced"]

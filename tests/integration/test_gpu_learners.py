@@ -42,7 +42,7 @@ SCRIPT = textwrap.dedent(
         out = {
             "use_gpu": use_gpu,
             "ray_learners": config.use_ray_learners(job, use_gpu),
-            "accelerators": ray.get([lr.accelerators.remote() for lr in engine.learners]),
+            "accelerators": ray.get([lr.accelerators.remote() for lr in engine.workers.learners]),
             "loss": [m["meta/loss"] for m in metrics],
         }
     finally:

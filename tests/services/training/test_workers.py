@@ -1,0 +1,180 @@
+"""`faults.Workers` on its own: real Ray actors on the session's local cluster, with
+stand-in learner and buffer actors (the calls' shapes, none of the science), killed with
+`ray.kill`. The whole-run fault tests are in tests/integration/test_faults.py."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from services.training import faults
+
+PER_LEARNER = 2
+
+
+class StandInLearner:
+    """Holds the level ids of its rows; a `Restarts` is ``{"ids", "valid"}`` over all rows."""
+
+    def __init__(self, offset: int, size: int):
+        self.rows = np.arange(offset, offset + size)
+        self.ids = self.rows.copy()
+        self.fresh = False
+
+    def ready(self):
+        return True
+
+    def pid(self):
+        return os.getpid()
+
+    def set_lifetimes(self, life):
+        self.ids = np.asarray(life["ids"])
+
+    def restart(self, restarts):
+        if restarts is not None:
+            mine = np.asarray(restarts["valid"])[self.rows]
+            self.ids = np.where(mine, np.asarray(restarts["ids"])[self.rows], self.ids)
+
+    def start_fresh(self, restarts):
+        self.restart(restarts)
+        self.fresh = True
+
+    def step(self, eta, key, restarts=None):
+        self.restart(restarts)
+        return {"grad": float(eta), "count": len(self.rows), "ended": True}, {"rows": self.rows}
+
+    def lifetimes(self):
+        return {"ids": self.ids, "fresh": self.fresh}
+
+    def live(self):
+        return self.ids, {"x": self.ids.astype(np.float32)}
+
+
+class StandInBuffer:
+    def __init__(self, num_rows: int):
+        self.num_rows, self.next_id, self.calls = num_rows, 100, []
+
+    def ready(self):
+        return True
+
+    def set_state(self, buffer, cache):
+        self.calls.append(("set_state", buffer, cache))
+
+    def get_state(self):
+        return "buffer", "cache"
+
+    def stats(self):
+        return {"scorer/replaced": 0, "calls": len(self.calls)}
+
+    def curriculum_step(self, key, antagonist_key, lost_rows, *ended):
+        # New levels for the lost rows only (the stand-in's ended rows keep theirs).
+        ids = np.arange(self.next_id, self.next_id + self.num_rows)
+        self.next_id += self.num_rows
+        self.calls.append(("curriculum_step", [int(r) for r in lost_rows], len(ended)))
+        return {"ids": ids, "valid": np.isin(np.arange(self.num_rows), lost_rows)}, {"next_id": self.next_id, "stats": self.stats(), "evaluated": len(ended), "metrics": {}}
+
+    def restore(self, saved, live_ids, levels, next_id, key):
+        self.calls.append(("restore", saved, np.asarray(live_ids).tolist(), int(next_id)))
+        self.next_id = max(self.next_id, int(next_id))
+
+    def recorded(self):
+        return self.calls
+
+
+def kill(actor) -> None:
+    """`ray.kill`, and wait until the actor is gone (the kill is asynchronous)."""
+    import ray
+
+    ray.kill(actor, no_restart=True)
+    with pytest.raises(ray.exceptions.RayActorError):
+        for _ in range(100):
+            ray.get(actor.ready.remote())
+
+
+@pytest.fixture(scope="module")
+def workers(ray_cluster):
+    """One set of actors for the module (starting them is most of its time): each test
+    kills some and reads what the recovery did, relative to where it found them."""
+    import jax
+
+    ray = ray_cluster
+    learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
+    w = faults.Workers(lambda i, cpus: learner_cls.remote(i * PER_LEARNER, PER_LEARNER),
+                       lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1)
+    w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=7, key=jax.random.PRNGKey(0))
+    yield w
+    w.close()
+
+
+def ids_of(workers) -> list[list[int]]:
+    import ray
+
+    workers.flush_restarts()
+    workers.wait()
+    return [ray.get(lr.live.remote())[0].tolist() for lr in workers.learners]
+
+
+def test_a_learner_that_dies_is_noted_and_its_rows_replaced_fresh(workers):
+    import ray
+
+    replaced = workers.log.learners_replaced
+    before = ids_of(workers)
+    old = workers.learners[0]
+    old_pid = ray.get(old.pid.remote())
+    kill(old)
+    calls = workers.step_learners(1.0, None)
+    got = workers.answers([summary for summary, _ in calls])
+    assert set(got) == {1} and workers.log.dead == {0}
+    dead, lost = workers.dead_rows()
+    assert dead == [0] and lost.tolist() == [0, 1]
+
+    report = workers.curriculum(None, None, [calls[1][1]], dead, lost)
+    assert report["evaluated"] == 1
+    assert workers.log.dead == set() and workers.log.learners_replaced == replaced + 1
+    workers.wait()  # the replacement's fresh start
+    new = workers.learners[0]
+    assert new is not old and ray.get(new.pid.remote()) != old_pid
+    life = ray.get(new.lifetimes.remote())
+    n = workers.next_id  # the buffer's new ids for the 4 rows end below it
+    assert life["fresh"] and life["ids"].tolist() == [n - 4, n - 3]  # its rows from the step's restarts
+    assert ids_of(workers)[1] == before[1]  # the survivor's rows keep their levels
+    assert ray.get(workers.buffer.recorded.remote())[-1] == ("curriculum_step", [0, 1], 1)
+
+
+def test_gather_lifetimes_recovers_a_dead_learner_first_and_counts_its_rows_once(workers):
+    import ray
+
+    replaced = workers.log.learners_replaced
+    before = ids_of(workers)
+    kill(workers.learners[1])
+    parts = workers.gather_lifetimes()
+    n = workers.next_id
+    assert [p["ids"].tolist() for p in parts] == [before[0], [n - 2, n - 1]]  # learner 1 fresh, on new levels
+    assert [p["fresh"] for p in parts][1]
+    assert workers.log.learners_replaced == replaced + 1 and workers.log.lost_between == PER_LEARNER
+    m = workers.metrics(lost_rows=0, answered=2)
+    assert m["fault/lost_lifetimes"] == PER_LEARNER and m["fault/learners_replaced"] == replaced + 1
+    assert workers.metrics(lost_rows=0, answered=2)["fault/lost_lifetimes"] == 0  # reported once
+    assert ray.get(workers.buffer.recorded.remote())[-1] == ("curriculum_step", [2, 3], 0)
+
+
+def test_a_dead_buffer_is_restored_from_the_saved_state_with_the_rows_in_flight(workers):
+    import ray
+
+    restores = workers.log.buffer_restores
+    live = [i for ids in ids_of(workers) for i in ids]
+    workers.save(("buffer1", "cache1"), step=9)
+    kill(workers.buffer)
+    assert workers.call_buffer("get_state") == ("buffer", "cache")  # answered by the restored actor
+    assert workers.log.buffer_restores == restores + 1 and workers.log.buffer_restored_from == 9
+    (restore,) = [c for c in ray.get(workers.buffer.recorded.remote()) if c[0] == "restore"]
+    assert restore[1] == ("buffer1", "cache1") and restore[2] == live and restore[3] == workers.next_id
+    assert workers.counts()["buffer_restores"] == restores + 1
+
+
+def test_counts_go_on_from_a_checkpoint():
+    log = faults.FaultLog()
+    log.load({"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 2})
+    assert log.counts({"scorer/replaced": 1}) == {"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 3}
+    assert log.counts({}) == {"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 2}
