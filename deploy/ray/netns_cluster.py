@@ -1,0 +1,264 @@
+"""A Ray cluster of separate hosts on one Linux machine: network namespaces on a bridge.
+
+    sudo python deploy/ray/netns_cluster.py [--name grv] [--workers 2] [--gpus 8] up
+    sudo python deploy/ray/netns_cluster.py exec HOST -- CMD ...   # e.g. exec client -- ray status
+    sudo python deploy/ray/netns_cluster.py cut HOST | mend HOST | slow HOST DELAY_MS RATE
+    sudo python deploy/ray/netns_cluster.py [--name grv] down
+
+The recipe of docs/cluster.md (a head with token authentication, eight-GPU workers that
+join it, a client that submits), on hosts that have their own addresses, so links can be
+cut and slowed the way a network fails. Each host is a network namespace with one veth
+into a switch namespace that holds the bridge; nothing is added to the machine's own
+namespace, and every address is in the test range `SUBNET`, reachable only between these
+namespaces. Roles, in address order:
+
+    head     ray start --head, no GPUs, token auth, dashboard and job API on its own address
+    w1, w2   ray start --address HEAD:6379 --num-gpus 8, each with its own --temp-dir
+    client   no Ray node: ray job submit / ray job logs / ray status from here
+
+The GPUs are declared, not present: learners ask for ``num_gpus`` as on the real cluster,
+so placement and Ray's ``CUDA_VISIBLE_DEVICES`` are the real thing, and JAX runs on the CPU.
+
+Stopping never uses ``ray stop`` (it ends every Ray process on the machine, other
+clusters' too): ``down`` kills the processes *inside this cluster's namespaces*
+(``ip netns pids``), then removes the namespaces, which takes their links with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SUBNET = "10.213.7"  # /24, private, owned by this script on this machine only
+HEAD_PORT, DASHBOARD_PORT = 6379, 8265
+BIN = Path(sys.executable).parent
+
+
+def _run(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, check=check, timeout=60)
+
+
+class NetnsCluster:
+    """The cluster named ``name``: ``up()``, then ``exec``/``popen`` on a host, ``cut``,
+    ``mend`` and ``slow`` its link, ``down()``. ``root`` holds the token, the hosts'
+    Ray temp dirs and their logs."""
+
+    def __init__(self, name: str = "grv", workers: int = 2, gpus: int = 8, cpus: int = 1,
+                 root: Path | None = None, env: dict | None = None):
+        if not name.isalnum() or len(name) > 6:
+            raise ValueError("name: up to 6 letters or digits (interface names are short)")
+        self.name, self.gpus, self.cpus = name, gpus, cpus
+        self.hosts = ["head", *(f"w{i + 1}" for i in range(workers)), "client"]
+        self.root = Path(root or f"/tmp/{name}-cluster")
+        self.token = self.root / "token"
+        self.extra_env = dict(env or {})
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    # -- names and addresses -----------------------------------------------------------
+
+    def ns(self, host: str) -> str:
+        return f"{self.name}-{host}"
+
+    def address(self, host: str) -> str:
+        return f"{SUBNET}.{self.hosts.index(host) + 1}"
+
+    @property
+    def head_address(self) -> str:
+        return f"{self.address('head')}:{HEAD_PORT}"
+
+    @property
+    def dashboard_url(self) -> str:
+        return f"http://{self.address('head')}:{DASHBOARD_PORT}"
+
+    def _switch(self) -> str:
+        return f"{self.name}-sw"
+
+    def _veth(self, host: str) -> tuple[str, str]:
+        """(the host's end, the switch's end)."""
+        i = self.hosts.index(host)
+        return f"{self.name}h{i}", f"{self.name}s{i}"
+
+    # -- the network ---------------------------------------------------------------------
+
+    @staticmethod
+    def available() -> str | None:
+        """None where namespaces can be made here, else why not (one line)."""
+        if shutil.which("ip") is None:
+            return "the ip command (iproute2) is not installed"
+        probe = f"grvprobe{os.getpid()}"
+        r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+        if r.returncode:
+            return f"ip netns add was refused ({r.stderr.strip() or r.returncode}); it needs root or CAP_SYS_ADMIN"
+        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+        return None
+
+    def network_up(self) -> None:
+        sw = self._switch()
+        _run("ip", "netns", "add", sw)
+        _run("ip", "-n", sw, "link", "add", "br0", "type", "bridge")
+        _run("ip", "-n", sw, "link", "set", "br0", "up")
+        for host in self.hosts:
+            ns, (inner, outer) = self.ns(host), self._veth(host)
+            _run("ip", "netns", "add", ns)
+            _run("ip", "-n", ns, "link", "set", "lo", "up")
+            _run("ip", "link", "add", inner, "netns", ns, "type", "veth", "peer", "name", outer, "netns", sw)
+            _run("ip", "-n", ns, "addr", "add", f"{self.address(host)}/24", "dev", inner)
+            _run("ip", "-n", ns, "link", "set", inner, "up")
+            _run("ip", "-n", sw, "link", "set", outer, "master", "br0")
+            _run("ip", "-n", sw, "link", "set", outer, "up")
+
+    def cut(self, host: str) -> None:
+        """The host's link goes down (its processes go on running)."""
+        _run("ip", "-n", self._switch(), "link", "set", self._veth(host)[1], "down")
+
+    def mend(self, host: str) -> None:
+        _run("ip", "-n", self._switch(), "link", "set", self._veth(host)[1], "up")
+
+    def slow(self, host: str, delay_ms: float, rate: str = "1gbit") -> None:
+        """Every packet the host sends waits ``delay_ms`` and the link carries ``rate`` (tc netem)."""
+        _run("ip", "netns", "exec", self.ns(host), "tc", "qdisc", "replace", "dev", self._veth(host)[0], "root",
+             "netem", "delay", f"{delay_ms}ms", "rate", rate)
+
+    def unslow(self, host: str) -> None:
+        _run("ip", "netns", "exec", self.ns(host), "tc", "qdisc", "del", "dev", self._veth(host)[0], "root",
+             check=False)
+
+    # -- processes -----------------------------------------------------------------------
+
+    def env(self, **extra) -> dict:
+        """A Ray process's environment here: this cluster's token and no Ray setting of the
+        machine's (another host would not have them; the test session's loopback-only mode,
+        RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0, would refuse a second node)."""
+        env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+        env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(self.token),
+                   PATH=f"{BIN}{os.pathsep}{env.get('PATH', '')}", **self.extra_env)
+        env.update(extra)
+        return env
+
+    def popen(self, host: str, cmd: list[str], log: str | None = None, **kw) -> subprocess.Popen:
+        """``cmd`` on ``host``, in a session of its own, output to ``root/<log>.log``."""
+        out = open(self.root / f"{log or host}.log", "ab")
+        return subprocess.Popen(["ip", "netns", "exec", self.ns(host), *cmd], stdout=out, stderr=subprocess.STDOUT,
+                                env=kw.pop("env", None) or self.env(), start_new_session=True, **kw)
+
+    def exec(self, host: str, cmd: list[str], timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+        return subprocess.run(["ip", "netns", "exec", self.ns(host), *cmd], capture_output=True, text=True,
+                              env=kw.pop("env", None) or self.env(), timeout=timeout, **kw)
+
+    def start_head(self) -> None:
+        self.procs["head"] = self.popen("head", [
+            str(BIN / "ray"), "start", "--head", "--block", f"--node-ip-address={self.address('head')}",
+            f"--port={HEAD_PORT}", "--num-gpus=0", "--num-cpus=1", f"--temp-dir={self.root / 'ray-head'}",
+            "--include-dashboard=true", f"--dashboard-host={self.address('head')}",
+            f"--dashboard-port={DASHBOARD_PORT}", "--disable-usage-stats"])
+
+    def start_worker(self, host: str) -> None:
+        self.procs[host] = self.popen(host, [
+            str(BIN / "ray"), "start", "--block", f"--address={self.head_address}",
+            f"--node-ip-address={self.address(host)}", f"--num-gpus={self.gpus}", f"--num-cpus={self.cpus}",
+            f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats"])
+
+    @property
+    def workers(self) -> list[str]:
+        return [h for h in self.hosts if h.startswith("w")]
+
+    def resources(self) -> dict:
+        """The cluster's alive nodes and total resources, asked from the client host."""
+        code = ("import json, ray; ray.init(address='%s', logging_level='ERROR'); "
+                "print(json.dumps({'nodes': sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive']), "
+                "'resources': ray.cluster_resources()}))" % self.head_address)
+        r = self.exec("client", [sys.executable, "-c", code], timeout=90)
+        if r.returncode:
+            raise RuntimeError(f"the client could not reach the head: {r.stderr.strip().splitlines()[-1:]}")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    def wait_for(self, nodes: int, timeout: float = 180) -> dict:
+        deadline, last = time.time() + timeout, None
+        while time.time() < deadline:
+            try:
+                last = self.resources()
+                if len(last["nodes"]) >= nodes:
+                    return last
+            except (RuntimeError, subprocess.TimeoutExpired, json.JSONDecodeError) as e:
+                last = str(e)
+            time.sleep(2)
+        raise TimeoutError(f"{nodes} Ray nodes not up in {timeout:.0f} s (last: {last})")
+
+    def up(self) -> dict:
+        self.root.mkdir(parents=True, exist_ok=True)
+        if not self.token.exists():
+            self.token.write_text(secrets.token_hex(32))
+            self.token.chmod(0o600)
+        self.network_up()
+        self.start_head()
+        self.wait_for(1)
+        for host in self.workers:
+            self.start_worker(host)
+        return self.wait_for(1 + len(self.workers))
+
+    def kill_host(self, host: str, sig: int = signal.SIGKILL) -> None:
+        """Every process inside ``host``'s namespace: its Ray node and all it started."""
+        r = subprocess.run(["ip", "netns", "pids", self.ns(host)], capture_output=True, text=True)
+        for pid in r.stdout.split():
+            try:
+                os.kill(int(pid), sig)
+            except ProcessLookupError:
+                pass
+
+    def down(self) -> None:
+        """Kill what runs in the namespaces, then remove them (their links go with them)."""
+        for host in self.hosts:
+            self.kill_host(host, signal.SIGTERM)
+        time.sleep(1)
+        for host in self.hosts:
+            self.kill_host(host)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+        for ns in [self.ns(h) for h in self.hosts] + [self._switch()]:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--name", default="grv")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--gpus", type=int, default=8)
+    p.add_argument("action", choices=("up", "down", "exec", "cut", "mend", "slow", "status"))
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="HOST [-- CMD ...] | HOST DELAY_MS [RATE]")
+    args = p.parse_args(argv)
+    c = NetnsCluster(args.name, args.workers, args.gpus)
+    if args.action == "up":
+        why = NetnsCluster.available()
+        if why:
+            print(f"netns_cluster: {why}", file=sys.stderr)
+            return 1
+        print(json.dumps({"up": c.up(), "head": c.head_address, "dashboard": c.dashboard_url,
+                          "token": str(c.token)}))
+    elif args.action == "down":
+        c.down()
+    elif args.action == "status":
+        print(json.dumps(c.resources()))
+    elif args.action == "exec":
+        host, cmd = args.rest[0], args.rest[1:]
+        cmd = cmd[1:] if cmd[:1] == ["--"] else cmd
+        return subprocess.call(["ip", "netns", "exec", c.ns(host), *cmd], env=c.env())
+    elif args.action == "slow":
+        c.slow(args.rest[0], float(args.rest[1]), args.rest[2] if len(args.rest) > 2 else "1gbit")
+    else:
+        getattr(c, args.action)(args.rest[0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""A Ray cluster of separate hosts (network namespaces on a bridge, `deploy/ray/netns_cluster.py`):
+a head with token authentication, two simulated eight-GPU servers and a client host.
+
+Every address is inside namespaces this module makes and removes; nothing listens on, or
+sends to, any other address. Where namespaces cannot be made (no root), the tests skip
+loudly, as the full-disk test does.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("netns_cluster", ROOT / "deploy" / "ray" / "netns_cluster.py")
+netns_cluster = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(netns_cluster)
+
+# The head declares a node dead after about 5 s without an answer (Ray's default is
+# tens of seconds): the cut tests then take seconds, not minutes.
+FAST_HEALTH_CHECK = {"RAY_health_check_period_ms": "1000", "RAY_health_check_timeout_ms": "1000",
+                     "RAY_health_check_failure_threshold": "5"}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    why = netns_cluster.NetnsCluster.available()
+    if why:
+        msg = f"CROSS-HOST TESTS NOT RUN: {why}"
+        print(f"\n*** {msg} ***", file=sys.stderr)
+        warnings.warn(msg)
+        pytest.skip(msg)
+    # A short root: Ray's unix sockets live under each host's temp dir (a 107-byte limit).
+    root = Path(tempfile.mkdtemp(prefix="grvtst-", dir="/tmp"))
+    c = netns_cluster.NetnsCluster(name="grvtst", root=root, env=FAST_HEALTH_CHECK)
+    c.down()  # what an interrupted earlier session left (its namespaces, and what runs in them)
+    try:
+        c.up()
+        yield c
+    finally:
+        c.down()
+        shutil.rmtree(root, ignore_errors=True)
+        assert not [ns for ns in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+                    if ns.startswith("grvtst-")]
+
+
+def test_the_cluster_joins_across_hosts_with_its_token(cluster):
+    r = cluster.resources()
+    assert r["nodes"] == [cluster.address(h) for h in ("head", "w1", "w2")]
+    assert r["resources"]["GPU"] == 16.0  # two eight-GPU servers; the head offers none
+    # A client without the token is refused.
+    env = {k: v for k, v in cluster.env().items() if not k.startswith("RAY_AUTH_TOKEN")}
+    code = f"import ray; ray.init(address='{cluster.head_address}', logging_level='ERROR')"
+    refused = cluster.exec("client", [sys.executable, "-c", code], env=env, timeout=60)
+    assert refused.returncode != 0 and "token" in refused.stderr.lower()
+    # Nothing of the cluster is in the machine's own namespace: no link, no address.
+    links = subprocess.run(["ip", "-o", "addr"], capture_output=True, text=True).stdout
+    assert "grvtst" not in links and netns_cluster.SUBNET + "." not in links
+
+
+def _alive(cluster) -> list[str]:
+    return cluster.resources()["nodes"]
+
+
+def test_a_cut_server_is_declared_dead_and_rejoins_when_its_node_is_started_again(cluster):
+    w2 = cluster.address("w2")
+    cluster.cut("w2")
+    t0 = time.time()
+    try:
+        while w2 in _alive(cluster):
+            assert time.time() - t0 < 60, "the head never noticed the cut link"
+            time.sleep(1)
+        detect_s = time.time() - t0
+    finally:
+        cluster.mend("w2")
+    # As a supervisor would: the cut host's node is started again, and it joins.
+    cluster.kill_host("w2")
+    time.sleep(1)
+    cluster.start_worker("w2")
+    t1 = time.time()
+    while w2 not in _alive(cluster):
+        assert time.time() - t1 < 120, "the restarted node never joined"
+        time.sleep(1)
+    rejoin_s = time.time() - t1
+    assert cluster.resources()["resources"]["GPU"] == 16.0
+    print(f"\ncut w2: declared dead after {detect_s:.1f} s; its restarted node joined in {rejoin_s:.1f} s")
+
+
+@pytest.mark.slow
+def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
+    """`ray job submit` from the client host, as docs/cluster.md tells a user; one learner
+    on each server; w2's link is cut for longer than the head's node timeout mid-run, then
+    its node is started again. The run finishes, its learner on w2 replaced."""
+    import re
+
+    from mlflow import MlflowClient
+
+    steps = 30
+    home = cluster.root / "home"
+    uri = f"sqlite:///{cluster.root / 'mlflow.db'}"
+    env_json = '{"env_vars": {"GROOVE_HOME": "%s"}}' % home
+    log = cluster.root / "job.log"
+    job = cluster.popen("client", ["ray", "job", "submit", "--address", cluster.dashboard_url, "--working-dir",
+                                   str(ROOT), "--runtime-env-json", env_json, "--", "groove", "train", "--preset",
+                                   "smoke", "--address", "auto", "--num-learners", "2", "-o", f"max_steps={steps}",
+                                   "-o", "metatest_every=0", "-o", "checkpoint_every=5", "--tracking-uri", uri],
+                        log="job", cwd=str(ROOT))
+    progress = re.compile(rf"\| (\d+)/{steps} \[")
+    deadline = time.time() + 400
+    while True:
+        done = [int(m) for m in progress.findall(log.read_text(errors="replace"))] if log.exists() else []
+        if done and max(done) >= 8:
+            break
+        assert job.poll() is None, log.read_text(errors="replace")[-3000:]
+        assert time.time() < deadline, "the run did not reach step 8"
+        time.sleep(2)
+    cluster.cut("w2")
+    time.sleep(25)  # past the head's node timeout (about 12 s here)
+    cluster.mend("w2")
+    cluster.kill_host("w2")
+    cluster.start_worker("w2")
+    assert job.wait(timeout=600) == 0, log.read_text(errors="replace")[-3000:]
+    text = log.read_text(errors="replace")
+    assert "Traceback" not in text and "succeeded" in text
+    client = MlflowClient(uri)
+    (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5)
+    assert run.info.status == "FINISHED"
+    replaced = client.get_metric_history(run.info.run_id, "fault/learners_replaced")
+    assert max(m.value for m in replaced) >= 1
+    assert max(m.step for m in client.get_metric_history(run.info.run_id, "meta/grad_norm")) >= steps - 10
