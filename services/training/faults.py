@@ -105,12 +105,13 @@ class Workers:
 
         self._new_learner, self._new_buffer = new_learner, new_buffer
         self.per_learner, self.cpu_share = per_learner, cpu_share
+        self.log = FaultLog()
         self.learners = [new_learner(i, None) for i in range(num_learners)]
         self.buffer = new_buffer(None)
-        ray.get([a.ready.remote() for a in (*self.learners, self.buffer)])
+        ray.get(self.buffer.ready.remote())
+        self._replace_until_ready(range(num_learners))
         self.pending: list[tuple[int, object]] = []  # (learner index, or -1: the buffer; ref)
         self.restarts = None  # ObjectRef of the last curriculum phase's Restarts, or None
-        self.log = FaultLog()
         self.key = None
         self.next_id = 0
         self.buffer_stats: dict = {}
@@ -126,14 +127,41 @@ class Workers:
     # -- state ----------------------------------------------------------------------------
 
     def start(self, lifetimes, buffer, cache, next_id: int, step: int, key) -> None:
-        """Hand every learner its rows of ``lifetimes`` (host arrays) and the buffer its state."""
+        """Hand every learner its rows of ``lifetimes`` (host arrays) and the buffer its state.
+
+        An actor lost while the run starts (before its first step) loses nothing: its rows
+        and the buffer's state are all here, so a learner is replaced and handed the same
+        rows, and the buffer is started again with the same state."""
         import ray
 
         self.restarts, self.next_id, self.key = None, next_id, key
-        ray.get([lr.set_lifetimes.remote(jax.tree.map(lambda a, i=i: a[self.rows_of(i)], lifetimes))
-                 for i, lr in enumerate(self.learners)] + [self.buffer.set_state.remote(buffer, cache)])
+        rows = lambda i: jax.tree.map(lambda a: a[self.rows_of(i)], lifetimes)  # noqa: E731
+        self._replace_until_ready(range(len(self.learners)), lambda i: self.learners[i].set_lifetimes.remote(rows(i)))
+        while True:
+            try:
+                ray.get(self.buffer.set_state.remote(buffer, cache))
+                break
+            except lost_errors():
+                kill(self.buffer)
+                self.buffer = self._new_buffer(placement.replacement_share(1, self.cpu_share))
+                self.log.buffer_restores += 1
         self.save(jax.device_get((buffer, cache)), step)
-        self.buffer_stats = ray.get(self.buffer.stats.remote())
+        self.buffer_stats = self.call_buffer("stats")
+
+    def _replace_until_ready(self, learners, call=None) -> None:
+        """``call(i)`` (default: ``ready``) on each learner of ``learners``; a learner lost
+        before it answers is replaced and called again, until all have answered."""
+        call = call or (lambda i: self.learners[i].ready.remote())
+        todo = list(learners)
+        while todo:
+            self.answers_of(todo, [call(i) for i in todo])
+            todo = sorted(self.log.dead)
+            cpus = placement.replacement_share(len(todo), self.cpu_share) if todo else None
+            for i in todo:
+                kill(self.learners[i])
+                self.learners[i] = self._new_learner(i, cpus)
+                self.log.learners_replaced += 1
+                self.log.dead.discard(i)
 
     def save(self, buffer_and_cache, step: int) -> None:
         """What a dead buffer is restored from: the last checkpoint's buffer and cache."""
@@ -156,10 +184,14 @@ class Workers:
 
     def answers(self, refs: list) -> dict:
         """``{learner index: its answer}`` for the learners that answered; the others are noted dead."""
+        return self.answers_of(range(len(refs)), refs)
+
+    def answers_of(self, learners, refs: list) -> dict:
+        """`answers` for calls on the learners of the indices ``learners``, in order."""
         import ray
 
         got = {}
-        for i, ref in enumerate(refs):
+        for i, ref in zip(learners, refs):
             try:
                 got[i] = ray.get(ref)
             except lost_errors():

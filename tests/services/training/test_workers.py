@@ -173,6 +173,22 @@ def test_a_dead_buffer_is_restored_from_the_saved_state_with_the_rows_in_flight(
     assert workers.counts()["buffer_restores"] == restores + 1
 
 
+def test_an_actor_lost_while_the_run_starts_is_replaced_and_loses_nothing(workers):
+    """Start-up is recovered as a step is: a learner lost before its rows arrive gets the
+    same rows on a replacement (they are all in the state being started from)."""
+    import ray
+
+    replaced, restores = workers.log.learners_replaced, workers.log.buffer_restores
+    kill(workers.learners[1])
+    kill(workers.buffer)
+    workers.start({"ids": np.array([40, 41, 42, 43])}, "buffer2", "cache2", next_id=44, step=11,
+                  key=workers.key)
+    assert ids_of(workers) == [[40, 41], [42, 43]]
+    assert workers.log.learners_replaced == replaced + 1 and workers.log.buffer_restores == restores + 1
+    assert ("set_state", "buffer2", "cache2") in ray.get(workers.buffer.recorded.remote())
+    assert workers.saved_step == 11
+
+
 def test_counts_go_on_from_a_checkpoint():
     log = faults.FaultLog()
     log.load({"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 2})
