@@ -16,7 +16,22 @@ from services.runtime.errors import RuntimeFailure, UsageError
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse's own errors: one line, exit 2
-        raise UsageError(f"{self.prog}: {message}")
+        # `main` says "groove: error:" already; a subcommand's parser names the command.
+        where = self.prog.removeprefix("groove").strip()
+        raise UsageError(f"{where}: {_suggest(message)}" if where else _suggest(message))
+
+
+def _suggest(message: str) -> str:
+    """argparse's "invalid choice: 'trian' (choose from ...)" with the nearest choice named."""
+    import difflib
+    import re
+
+    m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if not m:
+        return message
+    choices = re.findall(r"'([^']*)'", m.group(2)) or [c.strip() for c in m.group(2).split(",")]
+    near = difflib.get_close_matches(m.group(1), choices, n=1, cutoff=0.6)
+    return f"{message}; did you mean {near[0]!r}?" if near else message
 
 
 def build_parser() -> argparse.ArgumentParser:

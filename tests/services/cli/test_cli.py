@@ -74,3 +74,15 @@ def test_a_mistyped_key_gets_did_you_mean(capsys):
 def test_compare_names_a_missing_file_first(capsys, tmp_path):
     code, _, err = run_cli(capsys, "compare", str(tmp_path / "nope.json"))
     assert code == 2 and "nope.json: no such file" in one_line_error(err)
+
+
+def test_a_mistyped_command_gets_one_line_with_a_suggestion(capsys):
+    code, _, err = run_cli(capsys, "trian")
+    line = one_line_error(err)
+    assert code == 2 and line.count("groove") == 1  # not "groove: error: groove: ..."
+    assert line.endswith("did you mean 'train'?")
+    code, _, err = run_cli(capsys, "metatest", "--suite", "minatr")
+    line = one_line_error(err)
+    assert line.startswith("groove: error: metatest: argument --suite") and line.endswith("did you mean 'minatar'?")
+    code, _, err = run_cli(capsys, "zzzz")  # nothing near: no guess
+    assert "did you mean" not in one_line_error(err)
