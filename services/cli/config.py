@@ -52,7 +52,8 @@ def run(args) -> int:
                               "value": typed_config.to_dict_value(value)}))
         return 0
     widths = [max(len(r[0]) for r in rows), max(len(r[1]) for r in rows), max(len(_text(r[2])) for r in rows)]
-    print(f"  {'key':<{widths[0]}}  {'type':<{widths[1]}}  {'default':<{widths[2]}}  value")
+    print(f"  {'key':<{widths[0]}}  {'type':<{widths[1]}}  {'default':<{widths[2]}}  value"
+          "    (* the value differs from the code's default: a preset, --config or -o set it)")
     for key, tp, default, value in rows:
         mark = "*" if value != default else " "
         print(f"{mark} {key:<{widths[0]}}  {tp:<{widths[1]}}  {_text(default):<{widths[2]}}  {_text(value)}")

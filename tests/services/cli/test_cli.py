@@ -56,6 +56,7 @@ def test_config_show_lists_every_key_with_type_default_and_value(capsys):
     assert rows["seed"].startswith("*") and rows["seed"].split()[-1] == "7"
     assert rows["num_lifetimes"].split()[1:] == ["num_lifetimes", "int", "512", "4"]
     assert rows["tracking_wait_s"].startswith(" ")  # unchanged from the default: no mark
+    assert "(* the value differs from the code's default" in lines[0]  # the mark is explained
     assert rows["levels.max_steps_range"].split("  ")[-1].strip() == "[10, 50]"
 
     code, out, _ = run_cli(capsys, "config", "show", "--json")
