@@ -172,7 +172,11 @@ def format_comparison(c: dict) -> str:
 
     def cell(m, k):
         v, ci = c["methods"][m][k], c["methods"][m][k + "_ci"]
-        return f"{v:6.3f} [{ci[0]:6.3f}, {ci[1]:6.3f}]" if math.isfinite(v) else f"{'—':>24}"
+        if not math.isfinite(v):
+            return f"{'—':>24}"
+        if c["methods"][m]["seeds"] < 2:  # one seed resampled is itself: no interval
+            return f"{v:6.3f} n/a (1 seed)"
+        return f"{v:6.3f} [{ci[0]:6.3f}, {ci[1]:6.3f}]"
 
     head = f"{'method':<{width}} {'runs':>4} {'seeds':>5}  " + "  ".join(f"{k:<24}" for k in AGGREGATES)
     lines = [f"{c['suite']}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs: the spread within runs)", head,

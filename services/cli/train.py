@@ -325,7 +325,8 @@ def _final_line(step: int, run_id: str, uri: str, hook) -> str:
     else:
         at, agg = best
         low, high = agg["iqm_ci"]
-        result = f"best validation IQM {agg['iqm']:.3f} [95% CI {low:.3f}, {high:.3f}] at step {at}"
+        ci = f"95% CI {low:.3f}, {high:.3f}" if hook.request.seeds > 1 else "95% CI n/a (1 seed)"
+        result = f"best validation IQM {agg['iqm']:.3f} [{ci}] at step {at}"
     store = "" if uri == paths.default_tracking_uri() else f" --tracking-uri {uri}"
     ui = "groove ui" if uri.startswith("sqlite:") or not store else f"open {uri}"
     if store and uri.startswith("sqlite:"):

@@ -149,6 +149,9 @@ def format_table(result: dict) -> str:
     for k in ("iqm", "mean", "median", "optimality_gap"):
         ci = agg.get(k + "_ci")
         ci_text = f"  95% CI [{_fmt(ci[0], 0)}, {_fmt(ci[1], 0)}]" if ci else ""
+        if ci and result["seeds"] < 2:
+            # Resampling one seed gives that seed back: a zero-width interval reads as certainty.
+            ci_text = "  95% CI n/a (1 seed)"
         lines.append(f"{k:<15} {_fmt(agg[k], 0)}{ci_text}")
     lines.append(f"tasks: {result['num_tasks']} of {len(result['envs'])}"
                  + (f" (not normalisable: {', '.join(result['dropped_envs'])})" if result["dropped_envs"] else ""))

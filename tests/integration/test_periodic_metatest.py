@@ -70,10 +70,10 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
         (tmp_path / alias).mkdir()
         eta_file = registry.download_eta(f"models:/groove-eta@{alias}", uri, tmp_path / alias)
         assert read_eta_file(eta_file)[0]["source"]["step"] == step
-    # The last line says the best validation IQM, its CI and step.
+    # The last line says the best validation IQM and its step; one validation seed gives
+    # no interval (resampling it gives it back), and the line says so.
     last = out.strip().splitlines()[-1]
-    low, high = lows[best], highs[best]
-    assert f"best validation IQM {scores[best]:.3f} [95% CI {low:.3f}, {high:.3f}] at step {best}" in last, last
+    assert f"best validation IQM {scores[best]:.3f} [95% CI n/a (1 seed)] at step {best}" in last, last
 
 
 def test_metatest_keys_are_validated(capsys):

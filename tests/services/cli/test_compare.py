@@ -146,3 +146,11 @@ def test_results_group_by_their_arm_and_runs_are_compared_as_runs(tmp_path):
     # 2 against 2 fully apart: the smallest exact p, 1 / C(4, 2).
     assert d["permutation"]["p"] == pytest.approx(1 / 6) and d["permutation"]["exact"]
     assert "between runs (2 against 2" in out and "permutation p = 0.1667" in out
+
+
+def test_one_seed_prints_no_interval(tmp_path):
+    a = write(tmp_path, "a.json", result("groove", {"a": [1.0], "b": [0.5]}))
+    b = write(tmp_path, "b.json", result("lpg", {"a": [0.5], "b": [0.5]}))
+    code, out, err = cli(a, b, "--out", str(tmp_path / "c.png"))
+    assert code == 0, err
+    assert "n/a (1 seed)" in out and "[ 0.750" not in out

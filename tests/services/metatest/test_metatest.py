@@ -166,6 +166,9 @@ def test_table_and_plots(gridworld, tmp_path):
     _, r = gridworld
     table = metatest.format_table(r)
     assert "heldout_018" in table and "iqm" in table and "levels under 75% of A2C" in table
+    assert ("n/a (1 seed)" in table) == (r["seeds"] < 2)
+    one = metatest.format_table({**r, "seeds": 1})  # one seed: no interval that reads as certainty
+    assert "iqm" in one and "95% CI [" not in one and "95% CI n/a (1 seed)" in one
     files = metatest.write_plots(r, tmp_path)
     assert [f.name for f in files] == [f"gridworld_{n}.{x}" for n in ("curves", "scores", "profile") for x in ("png", "svg")]
 
