@@ -6,10 +6,13 @@ No command module imports another; what two of them need lives here (`tests/test
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import math
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from services.runtime import paths
@@ -144,25 +147,94 @@ def install_stop_signals(stop: threading.Event, message: str):
     return restore
 
 
+# -- `groove train`'s progress ----------------------------------------------------------
+#
+# * The science as running means over the lifetimes that ended recently (`WINDOW` of them),
+#   weighted by how many ended each step: the A2C-normalised return and the regret. One
+#   step's mean jumps with the few lifetimes that happen to end in it; before the first
+#   lifetime ends the field is blank, never ``nan``.
+# * The rate and the ETA from the steps after the first: the first holds the compilation and
+#   the step-0 validation, and would put the ETA hours out.
+# * On a terminal, a tqdm bar. Anywhere else (``ray job logs``, a batch scheduler's log
+#   file), one plain line every ``every`` steps and at the end, instead of carriage-return
+#   frames that arrive as one long line.
+
+WINDOW = 64  # lifetimes behind each running mean
+
+
+class RunningMean:
+    """The mean over the last ``window`` items of (mean, count) batches, weighted by count."""
+
+    def __init__(self, window: int = WINDOW):
+        self.window = window
+        self.batches: collections.deque = collections.deque()
+        self.count = 0
+
+    def add(self, mean: float, count: int) -> None:
+        if count <= 0 or mean is None or not math.isfinite(mean):
+            return
+        self.batches.append((float(mean), int(count)))
+        self.count += int(count)
+        while self.batches and self.count - self.batches[0][1] >= self.window:
+            self.count -= self.batches.popleft()[1]
+
+    @property
+    def value(self) -> float | None:
+        if not self.batches:
+            return None
+        return sum(m * n for m, n in self.batches) / sum(n for _, n in self.batches)
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
 class MetaTrainProgress:
-    """meta-step, the rate and ETA (tqdm's own), mean lifetime return and mean regret."""
+    def __init__(self, total: int, initial: int, stream=None, every: int | None = None, now=time.monotonic):
+        self.stream = stream if stream is not None else sys.stderr
+        self.total, self.step, self.now = total, initial, now
+        self.every = every or max(1, (total - initial) // 20)
+        self.normalised, self.regret = RunningMean(), RunningMean()
+        self.first_done_at: float | None = None  # the clock after the first step
+        self.steps_since_first = 0
+        isatty = getattr(self.stream, "isatty", None)
+        self.bar = None
+        if isatty is not None and isatty():
+            from tqdm import tqdm  # lazily: `groove --help` stays quick
 
-    def __init__(self, total: int, initial: int):
-        from tqdm import tqdm
-
-        self.bar = tqdm(
-            total=total, initial=initial, desc="meta-train", unit="step", file=sys.stderr,
-            dynamic_ncols=True, mininterval=1.0, smoothing=0.1,
-        )
-        self.ret = self.regret = float("nan")
+            self.bar = tqdm(total=total, initial=initial, desc="meta-train", unit="step", file=self.stream,
+                            dynamic_ncols=True, mininterval=1.0,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
     def update(self, report) -> None:
         m = report.metrics
-        self.ret = m.get("lifetime/return", self.ret)
-        self.regret = m.get("lifetime/regret", self.regret)
-        # One rate: tqdm's own (smoothed steps/s or s/step); the postfix holds the science.
-        self.bar.set_postfix({"return": f"{self.ret:.3f}", "regret": f"{self.regret:.3f}"}, refresh=False)
-        self.bar.update(1)
+        ended = int(m.get("lifetime/reported", m.get("lifetime/ended", 0)) or 0)
+        self.normalised.add(m.get("lifetime/a2c_normalized_return"), ended)
+        self.regret.add(m.get("lifetime/regret"), ended)
+        self.step += 1
+        t = self.now()
+        if self.first_done_at is None:
+            self.first_done_at = t
+        else:
+            self.steps_since_first += 1
+        if self.bar is not None:
+            self.bar.set_postfix_str(self.fields(t), refresh=False)
+            self.bar.update(1)
+        elif self.step % self.every == 0 or self.step >= self.total:
+            print(f"meta-step {self.step}/{self.total}  {self.fields(t)}", file=self.stream, flush=True)
+
+    def fields(self, t: float) -> str:
+        parts = []
+        if self.steps_since_first:
+            rate = self.steps_since_first / max(t - self.first_done_at, 1e-9)
+            parts.append(f"{rate:.2f} steps/s" if rate >= 1 else f"{1 / rate:.2f} s/step")
+            parts.append(f"ETA {_clock((self.total - self.step) / rate)}")
+        for name, mean in (("A2C-normalised return", self.normalised), ("regret", self.regret)):
+            parts.append(f"{name} {mean.value:.3f}" if mean.value is not None else f"{name} —")
+        return ", ".join(parts)
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()

@@ -284,8 +284,9 @@ def test_a_bare_console_run_is_quiet_and_ends_with_what_to_do_next(tmp_path):
     proc = subprocess.run([exe, "train", "--preset", "smoke", "--max-steps", "2"], capture_output=True, text=True,
                           env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    noise = [line for line in proc.stderr.replace("\r", "\n").splitlines()
-             if line.strip() and not line.startswith("meta-train:")]
+    # Not a terminal: the progress comes as plain lines ("meta-step 2/2 ..."), no frames.
+    assert "\r" not in proc.stderr and "meta-step 2/2" in proc.stderr
+    noise = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("meta-step ")]
     assert len(noise) <= 1 and all(line.startswith("groove: Ray token authentication is on") for line in noise), noise
     assert "os.fork" not in proc.stderr and "Started a local Ray instance" not in proc.stderr
     last = proc.stdout.strip().splitlines()[-1]
