@@ -19,7 +19,7 @@ meta-step, meta-training seed, method), for reports only.
 
 - a groove_core environment (`envs.base.Environment`: gridworld, MinAtar) — the whole
   lifetime runs inside one jit, as in meta-testing;
-- a gymnax environment — wrapped by `GymnaxEnv`, then as above;
+- a gymnax environment — wrapped by `envs.gymnax_env.GymnaxEnv`, then as above;
 - a gymnasium environment (an id, a constructor, or an instance's ``spec``) — ``num_envs``
   copies step on the host in a `gymnasium.vector.SyncVectorEnv`; the policy and the
   update are jitted (the same loop as `envs.atari.train_on_atari`).
@@ -39,10 +39,10 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import serialization, struct
+from flax import serialization
 
+from groove_core.envs.gymnax_env import GymnaxEnv
 from groove_core.host_loop import ReturnTracker, train_on_host
-from groove_core.envs.base import AutoResetEnv
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
 
@@ -130,52 +130,6 @@ def untrained_eta(rule: LPGRule, seed: int):
 
 
 # -- environments ----------------------------------------------------------------------
-
-
-@struct.dataclass
-class GymnaxState:
-    inner: Any
-    obs: jax.Array
-    episode_return: jax.Array  # float32 []
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class GymnaxEnv(AutoResetEnv):
-    """A gymnax environment behind groove_core's `Environment` interface (params are the
-    gymnax env params; ``info["episode_return"]`` is kept in the state)."""
-
-    env: Any
-
-    @property
-    def default_params(self):
-        return self.env.default_params
-
-    @property
-    def num_actions(self) -> int:
-        return int(self.env.num_actions)
-
-    @property
-    def observation_shape(self) -> tuple[int, ...]:
-        return tuple(self.env.observation_space(self.default_params).shape)
-
-    observation_dtype = jnp.float32
-    num_tabular_states = None
-
-    def reset_env(self, key, params):
-        obs, inner = self.env.reset_env(key, params)
-        return GymnaxState(inner, jnp.asarray(obs, jnp.float32), jnp.zeros((), jnp.float32))
-
-    def step_env(self, key, state, action, params):
-        # gymnax's own `step` splits (transition, reset) the same way (`step_keys`).
-        obs, inner, reward, terminated, _ = self.env.step_env(key, state.inner, action, params)
-        truncated = self.env.is_truncated(inner, params)
-        return GymnaxState(inner, jnp.asarray(obs, jnp.float32), state.episode_return), reward, terminated, truncated
-
-    def observe(self, state, params):
-        return state.obs
-
-    def max_episode_steps(self, params):
-        return jnp.asarray(params.max_steps_in_episode, jnp.int32)
 
 
 def _is_groove_env(env) -> bool:
