@@ -145,9 +145,10 @@ class NetnsCluster:
 
     def popen(self, host: str, cmd: list[str], log: str | None = None, **kw) -> subprocess.Popen:
         """``cmd`` on ``host``, in a session of its own, output to ``root/<log>.log``."""
-        out = open(self.root / f"{log or host}.log", "ab")
-        return subprocess.Popen(["ip", "netns", "exec", self.ns(host), *cmd], stdout=out, stderr=subprocess.STDOUT,
-                                env=kw.pop("env", None) or self.env(), start_new_session=True, **kw)
+        with open(self.root / f"{log or host}.log", "ab") as out:  # the child keeps its own copy
+            return subprocess.Popen(["ip", "netns", "exec", self.ns(host), *cmd], stdout=out,
+                                    stderr=subprocess.STDOUT, env=kw.pop("env", None) or self.env(),
+                                    start_new_session=True, **kw)
 
     def exec(self, host: str, cmd: list[str], timeout: float = 120, **kw) -> subprocess.CompletedProcess:
         return subprocess.run(["ip", "netns", "exec", self.ns(host), *cmd], capture_output=True, text=True,
