@@ -45,6 +45,8 @@ def add_parser(sub) -> None:
         help="set one config key (dotted, value as YAML), e.g. -o curriculum.replay_prob=0.3; repeatable",
     )
     p.add_argument("--address", default=None, help="Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT); default: start a local one")
+    p.add_argument("--ray-dashboard", action="store_true",
+                   help="start the embedded Ray's dashboard on 127.0.0.1 and print its URL (to see the run's actors)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite store under the groove home)")
     p.add_argument("--experiment", default=None, help="MLflow experiment name (config key experiment)")
     p.add_argument("--checkpoint-dir", default=None, metavar="DIR", help="this run's checkpoint directory (default: <home>/checkpoints/<run id>)")
@@ -165,7 +167,7 @@ def run(args) -> int:
 
     import ray
 
-    started_ray = connect_ray(args.address)
+    started_ray = connect_ray(args.address, dashboard=args.ray_dashboard)
     try:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         use_gpu = config.check_cluster(job, gpus)

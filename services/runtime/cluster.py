@@ -55,8 +55,10 @@ def loopback_ray() -> None:
         constants.ENABLE_RAY_CLUSTER = False
 
 
-def connect_ray(address: str | None) -> bool:
-    """Connect to (or start) Ray; True when this call started it (so it shuts it down)."""
+def connect_ray(address: str | None, dashboard: bool = False) -> bool:
+    """Connect to (or start) Ray; True when this call started it (so it shuts it down).
+    ``dashboard``: an embedded cluster starts Ray's dashboard on 127.0.0.1 and says its URL
+    (a cluster joined has its own)."""
     import ray
 
     # Inside a `ray job submit` job the cluster's address arrives in RAY_ADDRESS.
@@ -75,8 +77,11 @@ def connect_ray(address: str | None) -> bool:
             # Ray's own INFO/WARNING lines (the banner, the token notice) give way to the one below.
             if address is None:
                 # The embedded cluster is this process's alone: loopback only, never the network.
-                ray.init(address="local", include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
-                         _node_ip_address="127.0.0.1")
+                ctx = ray.init(address="local", include_dashboard=dashboard, dashboard_host="127.0.0.1",
+                               log_to_driver=False, logging_level=logging.ERROR, _node_ip_address="127.0.0.1")
+                if dashboard:
+                    print(f"groove: Ray dashboard of this run at http://{ctx.dashboard_url} "
+                          "(sign in with the cluster token)", flush=True)
             else:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
     except ConnectionError as e:

@@ -329,3 +329,35 @@ def test_eta_is_a_registered_model_that_trains_agents(smoke, store, tmp_path, tr
     import os
 
     assert os.environ.get("MLFLOW_TRACKING_URI") != uri  # the registry left the process's default alone
+
+
+def test_ray_dashboard_of_a_local_run_is_on_loopback_and_answers(tmp_path):
+    """`groove train --ray-dashboard`: the embedded Ray's dashboard on 127.0.0.1, its URL
+    said, and the page served while the run goes."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import urllib.request
+
+    exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
+    env = {**os.environ, "GROOVE_HOME": str(tmp_path / "home"), "PYTHONUNBUFFERED": "1",
+           "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or ""}
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.Popen([exe, "train", "--preset", "smoke", "--max-steps", "2", "-o", "metatest_every=0",
+                             "--ray-dashboard"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        url = None
+        for line in proc.stdout:
+            m = re.match(r"groove: Ray dashboard of this run at (http://127\.0\.0\.1:\d+) ", line)
+            if m:
+                url = m.group(1)
+                break
+        assert url, "no dashboard URL line"
+        with urllib.request.urlopen(url, timeout=30) as page:  # loopback: this run's own server
+            assert page.status == 200
+        rest = proc.stdout.read()
+        assert proc.wait(timeout=600) == 0 and "finished 2 meta-steps" in rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
