@@ -182,7 +182,7 @@ class RunningMean:
     def value(self) -> float | None:
         if not self.batches:
             return None
-        return sum(m * n for m, n in self.batches) / sum(n for _, n in self.batches)
+        return sum(m * n for m, n in self.batches) / self.count
 
 
 def _clock(seconds: float) -> str:
