@@ -174,12 +174,14 @@ class NetnsCluster:
     def resources(self) -> dict:
         """The cluster's alive nodes and total resources, asked from the client host."""
         code = ("import json, ray; ray.init(address='%s', logging_level='ERROR'); "
-                "print(json.dumps({'nodes': sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive']), "
+                "print('NODES', json.dumps({'nodes': sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive']), "
                 "'resources': ray.cluster_resources()}))" % self.head_address)
         r = self.exec("client", [sys.executable, "-c", code], timeout=90)
         if r.returncode:
             raise RuntimeError(f"the client could not reach the head: {r.stderr.strip().splitlines()[-1:]}")
-        return json.loads(r.stdout.strip().splitlines()[-1])
+        # Ray prints notices of its own on stdout too (lagging heartbeats during a cut).
+        (line,) = [x for x in r.stdout.splitlines() if x.startswith("NODES ")]
+        return json.loads(line.removeprefix("NODES "))
 
     def wait_for(self, nodes: int, timeout: float = 180) -> dict:
         deadline, last = time.time() + timeout, None
