@@ -100,7 +100,8 @@ def config_hashes(config: dict) -> dict:
     def h(c):
         return hashlib.sha256(json.dumps(c, sort_keys=True).encode()).hexdigest()
 
-    return {"config_sha256": h(config), "config_sha256_without_seed": h({k: v for k, v in config.items() if k != "seed"})}
+    without_seed = {k: v for k, v in config.items() if k != "seed"}
+    return {"config_sha256": h(config), "config_sha256_without_seed": h(without_seed)}
 
 
 def train(out: pathlib.Path, tree: pathlib.Path, arm: str, seed: int, plan: dict, code: dict) -> None:

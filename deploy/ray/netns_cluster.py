@@ -174,8 +174,9 @@ class NetnsCluster:
     def resources(self) -> dict:
         """The cluster's alive nodes and total resources, asked from the client host."""
         code = ("import json, ray; ray.init(address='%s', logging_level='ERROR'); "
-                "print('NODES', json.dumps({'nodes': sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive']), "
-                "'resources': ray.cluster_resources()}))" % self.head_address)
+                "alive = sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive']); "
+                "print('NODES', json.dumps({'nodes': alive, 'resources': ray.cluster_resources()}))"
+                % self.head_address)
         r = self.exec("client", [sys.executable, "-c", code], timeout=90)
         if r.returncode:
             raise RuntimeError(f"the client could not reach the head: {r.stderr.strip().splitlines()[-1:]}")

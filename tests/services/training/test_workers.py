@@ -72,7 +72,8 @@ class StandInBuffer:
         ids = np.arange(self.next_id, self.next_id + self.num_rows)
         self.next_id += self.num_rows
         self.calls.append(("curriculum_step", [int(r) for r in lost_rows], len(ended)))
-        return {"ids": ids, "valid": np.isin(np.arange(self.num_rows), lost_rows)}, {"next_id": self.next_id, "stats": self.stats(), "evaluated": len(ended), "metrics": {}}
+        restarts = {"ids": ids, "valid": np.isin(np.arange(self.num_rows), lost_rows)}
+        return restarts, {"next_id": self.next_id, "stats": self.stats(), "evaluated": len(ended), "metrics": {}}
 
     def restore(self, saved, live_ids, levels, next_id, key):
         self.calls.append(("restore", saved, np.asarray(live_ids).tolist(), int(next_id)))
