@@ -100,7 +100,7 @@ def measure(n: int, args) -> None:
         "overrides": args.override,
         "scorers": args.scorers,
         "steps": args.steps,
-        "cpus_per_actor": engine.cpu_share,
+        "cpus_per_actor": engine.workers.cpu_share,
     }
     k = job.meta.num_inner_updates
     emit("scaling_meta_steps_per_s", args.steps / total, "meta-steps/s", **cfg)
