@@ -16,7 +16,7 @@ Figures:
   buffer_curriculum_phase_s        the buffer call's core (`Curriculum.phase`): score the
                                    ended lifetimes, report them, hand out their levels
   buffer_cache_lookup_s            the antagonist returns of the ended lifetimes' levels
-  buffer_cache_refresh_s           prune the cache to the live ids, fold in fresh returns
+  buffer_cache_refresh_s           plan a refresh (prune to the live ids, book the runs), fold its returns in
   meta_gradient_bytes              η's size in float32 (one meta-gradient)
 """
 
@@ -71,7 +71,8 @@ def filled_buffer(trainer, key):
 def main(argv=None) -> None:
     from groove_core.lpg.network import init_lpg
     from groove_core.metatrain import trainer_for
-    from groove_core.phases import Ended, pad_rows, sum_gradients, take
+    from groove_core.phases import pad_rows, sum_gradients, take
+    from groove_core.records import AntagonistRefresh, Ended, Restarts
     from services.config import job as config
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -118,10 +119,17 @@ def main(argv=None) -> None:
     emit("buffer_cache_lookup_s", median_seconds(lambda: curriculum.cache_lookup(cache, rows), args.repeats), "s", **cfg)
     live = np.arange(cap, cap + L, dtype=np.int32)
     keep = np.concatenate([np.asarray(buffer.ids), live])
-    rets = rng.normal(size=n).astype(np.float32)
+    handed = Restarts(rows=padded, valid=valid, levels=take(stored, padded), level_ids=live[: padded.size],
+                      key=jax.random.PRNGKey(3))
+    request = AntagonistRefresh(jax.random.PRNGKey(4), keep, handed, np.zeros(padded.size, bool))
 
     def refresh():
-        return curriculum.cache_update(curriculum.prune(cache, keep), live[:n], rets)
+        # What the buffer actor does per step beside the phase (the training is the scorers'):
+        # plan the refresh (prune, book the runs), and fold one job's returns in.
+        planned, job = curriculum.plan(cache, request)
+        if job is None:
+            return planned
+        return curriculum.fold(planned, job, rng.normal(size=job.run_ids.size).astype(np.float32))
 
     emit("buffer_cache_refresh_s", median_seconds(refresh, args.repeats), "s", **cfg)
 
@@ -134,7 +142,8 @@ def _full_cache(trainer, num_lifetimes: int):
     cap = curriculum.sampler.capacity
     cache = antagonist_cache.init(curriculum.cache_capacity)
     ids = np.arange(cap + num_lifetimes, dtype=np.int32)
-    return curriculum.cache_update(cache, ids, np.zeros(ids.size, np.float32))
+    cache = antagonist_cache.reserve(cache, ids, np.ones(ids.size, np.int32))
+    return antagonist_cache.fold(cache, ids, np.zeros(ids.size, np.float32))
 
 
 if __name__ == "__main__":

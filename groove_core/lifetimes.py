@@ -29,6 +29,7 @@ import numpy as np
 from flax import struct
 
 from groove_core.lpg import meta
+from groove_core.records import Restarts
 
 
 @struct.dataclass
@@ -43,24 +44,6 @@ class Lifetimes:
     @property
     def size(self) -> int:
         return self.age.shape[0]
-
-
-@struct.dataclass
-class Restarts:
-    """Rows that start over, as a padded list: entry j restarts global row ``rows[j]`` on
-    ``levels[j]`` (id ``level_ids[j]``) when ``valid[j]``. ``key`` draws the fresh agents:
-    row r's from ``fold_in(key, r)``. A record for all rows of a run; each learner applies
-    the entries of its own rows and drops the rest."""
-
-    rows: jax.Array  # int32 [P]
-    valid: jax.Array  # bool [P]
-    levels: Any  # [P, ...]
-    level_ids: jax.Array  # int32 [P]
-    key: jax.Array  # the fresh agents' key
-
-    @property
-    def num(self) -> int:
-        return int(np.asarray(self.valid).sum())
 
 
 def row_keys(key, rows):

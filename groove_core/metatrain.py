@@ -31,6 +31,7 @@ import optax
 from flax import struct
 
 from groove_core import lifetimes as lt
+from groove_core import records
 from groove_core import step_metrics
 from groove_core.agents.networks import make_agent
 from groove_core.curriculum import antagonist_cache, scores
@@ -194,42 +195,44 @@ class MetaTrainer:
         state = self.initial_state()
         k_ant = self._init_keys()[3]
         life = state.lifetimes
-        first = lt.Restarts(rows=jnp.arange(life.size), valid=jnp.ones(life.size, bool), levels=life.levels,
-                            level_ids=life.level_ids, key=k_ant)
-        keep = self.curriculum.keep_ids(state.buffer)
-        cache = self.curriculum.score_handed_out(k_ant, state.cache, keep, first, np.zeros(life.size, bool))
-        return state.replace(cache=cache)
+        first = records.Restarts(rows=jnp.arange(life.size), valid=jnp.ones(life.size, bool), levels=life.levels,
+                                 level_ids=life.level_ids, key=k_ant)
+        refresh = records.AntagonistRefresh(k_ant, self.curriculum.keep_ids(state.buffer), first,
+                                            np.zeros(life.size, bool))
+        return state.replace(cache=self.curriculum.score_handed_out(state.cache, refresh))
 
     # -- one meta-step --------------------------------------------------------------------
 
     def step(self, state: MetaTrainState) -> tuple[MetaTrainState, dict]:
-        """One meta-step; returns the new state and host-side metrics (floats)."""
+        """One meta-step; returns the new state and host-side metrics (floats). The Ray
+        engine runs the same four calls, each on the actor that holds its data: the
+        learner half, the η update, the curriculum half, `commit`."""
         key, k_learn, k_curriculum, k_antagonist = self.step_keys(state.key)
         grad_sum, count, metrics, ended, life = self.learner.step(state.eta, state.lifetimes, k_learn)
         eta, opt_state, grad_norm, finite = self._apply(state.eta, state.opt_state, grad_sum, count)
         out = step_metrics.gradient(metrics, grad_norm, finite)
-        buffer, cache = state.buffer, state.cache
-        num_evaluated = 0
-        if ended is not None:
-            buffer, restarts, outcome = self.curriculum.phase(buffer, cache, ended, k_curriculum)
-            keep = self.curriculum.keep_ids(buffer)
-            cache = self.curriculum.score_handed_out(k_antagonist, cache, keep, restarts, outcome["replayed"])
-            life = self.learner.restart(life, restarts)
-            out.update(step_metrics.ended(ended, outcome, self.needs_antagonist))
-            num_evaluated = int(np.asarray(ended.evaluated).sum())
-        out["lifetime/ended"] = num_evaluated
-        out.update(step_metrics.buffer(buffer))
-        state = MetaTrainState(
-            eta=eta, opt_state=opt_state, lifetimes=life, buffer=buffer, cache=cache, key=key,
-            step=state.step + 1, skipped_steps=state.skipped_steps + (1 - finite.astype(jnp.int32)),
-            lifetimes_ended=state.lifetimes_ended + num_evaluated,
-        )
-        return state, out
+        half = self.curriculum.step(state.buffer, state.cache, ended, k_curriculum, k_antagonist)
+        cache = state.cache if half.refresh is None else self.curriculum.score_handed_out(state.cache, half.refresh)
+        out.update(half.metrics)
+        out["lifetime/ended"] = half.evaluated
+        out.update(step_metrics.buffer(half.buffer))
+        state = state.replace(lifetimes=self.learner.restart(life, half.restarts), buffer=half.buffer, cache=cache)
+        return commit(state, eta, opt_state, key, finite, half.evaluated), out
 
     def transitions_per_step(self) -> int:
         """Agent env-steps per meta-step (K inner rollouts + the fresh evaluation rollout)."""
         m = self.cfg.meta
         return self.cfg.num_lifetimes * m.num_envs * m.rollout_len * (m.num_inner_updates + 1)
+
+
+def commit(state: MetaTrainState, eta, opt_state, key, finite, evaluated: int) -> MetaTrainState:
+    """The end of a meta-step, once every part of it has succeeded: η and its optimiser
+    state, the next step key, and the counters (steps, refused meta-gradients, lifetimes
+    evaluated). Both engines commit through this; the Ray engine's state has no
+    lifetimes, buffer or cache (the actors hold them)."""
+    return state.replace(eta=eta, opt_state=opt_state, key=key, step=state.step + 1,
+                         skipped_steps=state.skipped_steps + (1 - jnp.asarray(finite).astype(jnp.int32)),
+                         lifetimes_ended=state.lifetimes_ended + evaluated)
 
 
 def _antagonist_rule(algo: str):

@@ -1,4 +1,5 @@
-"""The learner phase of a meta-step, and the `Ended` record it hands to the curriculum.
+"""The learner phase of a meta-step, ending in the `Ended` record (`groove_core.records`)
+that it hands to the curriculum.
 
 A meta-step is two pure phases that both engines compose (`MetaTrainer.step` on one
 device, the Ray engine across actors):
@@ -15,14 +16,13 @@ rows are split over learners, they draw the same numbers.
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from groove_core import lifetimes as lt
+from groove_core import records
+from groove_core.records import Ended
 from groove_core.envs.optimal import optimal_return
 from groove_core.evaluation.returns import agent_policy, evaluate_returns, random_policy_return
 
@@ -42,33 +42,6 @@ def pad_rows(idx: np.ndarray, least: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 def take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
-
-
-@struct.dataclass
-class Ended:
-    """The lifetimes that end this step, as a padded list of global rows.
-
-    ``valid``: the entry is a row that starts over. ``evaluated``: it was evaluated (a
-    row lost with its learner is not). ``report``: its lifetime lasted its level's whole
-    lifetime, so it is an equal-budget comparison with the antagonist: scored, reported
-    to the buffer, counted in the A2C-normalised return. A staggered first generation
-    trains η but is not reported."""
-
-    rows: jax.Array  # int32 [P]
-    valid: jax.Array  # bool [P]
-    evaluated: jax.Array  # bool [P]
-    report: jax.Array  # bool [P]
-    level_ids: jax.Array  # int32 [P]
-    levels: Any  # [P, ...]
-    final_return: jax.Array  # float32 [P]: the final policy's return
-    random_return: jax.Array  # float32 [P]: the uniform-random policy's
-    optimal_return: jax.Array  # float32 [P]: the DP optimum
-    pvl: jax.Array  # float32 [P]: positive value loss of the last meta-step
-    l1_value_loss: jax.Array  # float32 [P]
-
-    @property
-    def num(self) -> int:
-        return int(np.asarray(self.valid).sum())
 
 
 def merge_ended(parts, lost_rows=(), template_level=None) -> Ended | None:
@@ -146,7 +119,7 @@ class LearnerPhase:
             )
         return grad_sum, life.size, metrics, record, life
 
-    def restart(self, life: lt.Lifetimes, restarts: lt.Restarts | None, offset: int = 0) -> lt.Lifetimes:
+    def restart(self, life: lt.Lifetimes, restarts: records.Restarts | None, offset: int = 0) -> lt.Lifetimes:
         """``life`` with the entries of ``restarts`` for its rows applied (None: unchanged)."""
         if restarts is None:
             return life

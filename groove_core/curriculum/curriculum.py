@@ -1,28 +1,46 @@
-"""The curriculum phase of a meta-step: score the ended lifetimes, report them, hand out
+"""The curriculum half of a meta-step: score the ended lifetimes, report them, hand out
 their replacements; and the antagonist returns that algorithmic regret is taken against.
 
-`Curriculum.phase` is one jitted function of (buffer, antagonist cache, `Ended`, key) →
-(buffer, `Restarts`, outcome). The buffer keeps which level every current lifetime holds
-(``live_ids``), so the phase needs nothing but its arguments, and the engine that calls
-it (the core's loop, or the Ray buffer actor) holds no copy of levels or lifetimes.
+`Curriculum.step` is the whole half, written once for both engines: the phase (one
+jitted function of (buffer, antagonist cache, `Ended`, key) → (buffer, `Restarts`,
+outcome)), the `AntagonistRefresh` it asks for, the ended rows' metrics and their count.
+The buffer keeps which level every current lifetime holds (``live_ids``), so the phase
+needs nothing but its arguments, and the engine that calls it (`MetaTrainer.step`, or
+the Ray buffer actor) holds no copy of levels or lifetimes.
 
-Antagonists (`score_handed_out`) are trained from the moment a level is handed out: a
-fresh level gets ``seeds`` runs, and each replay of a stored level adds one more, up to
-``max_seeds``, to the cache's running mean, so that a lucky first draw of a bimodal A2C
-is not frozen into the score PLR ranks by. V_φ(antagonist) does not depend on η, so
-none of this waits on the learners.
+Antagonists are trained from the moment a level is handed out: a fresh level gets
+``seeds`` runs, and each replay of a stored level adds one more, up to ``max_seeds``, to
+the cache's running mean, so that a lucky first draw of a bimodal A2C is not frozen into
+the score PLR ranks by. `plan` decides those runs at once and books them in the cache;
+`fold` adds their returns whenever they are trained (`score_handed_out` does both at
+once). V_φ(antagonist) does not depend on η, so none of this waits on the learners.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from groove_core import lifetimes as lt
+from groove_core import records, step_metrics
 from groove_core.curriculum import antagonist_cache, scores
 from groove_core.curriculum.plr import BufferState, LevelSampler
-from groove_core.phases import Ended, bucket, take
+from groove_core.phases import bucket, take
+from groove_core.records import AntagonistJob, AntagonistRefresh, Ended
+
+
+class CurriculumStep(NamedTuple):
+    """What the curriculum half of a meta-step gives the engine: the new buffer, the
+    `Restarts` for the learners and the `AntagonistRefresh` for the scorers (both None
+    when no row ended), the ended rows' metrics and the count of evaluated rows."""
+
+    buffer: BufferState
+    restarts: records.Restarts | None
+    refresh: AntagonistRefresh | None
+    metrics: dict
+    evaluated: int
 
 
 def _pad_ids(ids) -> tuple[np.ndarray, np.ndarray]:
@@ -54,8 +72,10 @@ class Curriculum:
         self._phase = jax.jit(self._phase_impl)
         self._hand_out = jax.jit(self.sampler.hand_out, static_argnums=2)
         self._train = jax.jit(jax.vmap(lambda key, level: antagonist.train(key, level).final_return))
-        self._update = jax.jit(antagonist_cache.update)
+        self._reserve = jax.jit(antagonist_cache.reserve)
+        self._fold = jax.jit(antagonist_cache.fold)
         self._lookup = jax.jit(antagonist_cache.lookup)
+        self._planned = jax.jit(antagonist_cache.planned)
         self._prune = jax.jit(antagonist_cache.prune)
 
     # -- state ----------------------------------------------------------------------------
@@ -80,7 +100,7 @@ class Curriculum:
         level_scores = self.score_fn.fn(outcome).astype(jnp.float32)
         buffer, _ = self.sampler.report_batch(buffer, ended.levels, level_scores, ended.level_ids, ended.report)
         buffer, levels, replayed, ids, info = self.sampler.hand_out(k_sample, buffer, self.generate, ended.rows, ended.valid)
-        restarts = lt.Restarts(rows=ended.rows, valid=ended.valid, levels=levels, level_ids=ids, key=k_restart)
+        restarts = records.Restarts(rows=ended.rows, valid=ended.valid, levels=levels, level_ids=ids, key=k_restart)
         return buffer, restarts, {"score": level_scores, "antagonist": antagonist, "count": count,
                                   "replayed": replayed, **info}
 
@@ -96,16 +116,42 @@ class Curriculum:
             raise RuntimeError("antagonist return missing for an ended lifetime's level")
         return buffer, restarts, outcome
 
+    def step(self, buffer: BufferState, cache, ended: Ended | None, key, antagonist_key) -> CurriculumStep:
+        """The curriculum half of a meta-step, whole: the phase on ``ended`` (None: no row
+        ends, nothing changes), the antagonist refresh it asks for (trained with
+        ``antagonist_key``; the engine plans it with `plan`, now or off the critical
+        path), the ended rows' metrics and how many were evaluated. ``cache`` needs the
+        returns of the reported levels folded in; nothing else of it is read."""
+        if ended is None:
+            return CurriculumStep(buffer, None, None, {}, 0)
+        buffer, restarts, outcome = self.phase(buffer, cache, ended, key)
+        restarts = jax.device_get(restarts)
+        refresh = AntagonistRefresh(antagonist_key, self.keep_ids(buffer), restarts, outcome["replayed"])
+        metrics = step_metrics.ended(ended, outcome, self.needs_antagonist)
+        return CurriculumStep(buffer, restarts, refresh, metrics, int(np.asarray(ended.evaluated).sum()))
+
+    def rescore(self, buffer: BufferState, cache, live_ids, live_levels, key) -> AntagonistRefresh | None:
+        """After a restore: the refresh that trains again the antagonists of the levels in
+        flight (``live_ids`` [L] and their levels) that ``cache`` has nothing folded in
+        for, as fresh levels (their seeds); None when none is missing."""
+        ids = np.asarray(live_ids, np.int32)
+        missing = self.cache_lookup(cache, ids)[1] == 0
+        if not (self.needs_antagonist and missing.any()):
+            return None
+        rows = np.arange(ids.size, dtype=np.int32)
+        again = records.Restarts(rows=rows, valid=missing, levels=live_levels, level_ids=ids, key=key)
+        return AntagonistRefresh(key, self.keep_ids(buffer), again, np.zeros(ids.size, bool))
+
     # -- antagonists ----------------------------------------------------------------------
 
-    def seeds_to_train(self, restarts: lt.Restarts, replayed, cached_count) -> np.ndarray:
+    def seeds_to_train(self, restarts: records.Restarts, replayed, planned) -> np.ndarray:
         """Antagonist runs each hand-out entry starts: ``seeds`` for a fresh level, one
-        for a replayed level below ``max_seeds`` (``cached_count`` [P] seeds cached or in
-        training), none for padding or when no score needs an antagonist."""
+        for a replayed level below ``max_seeds`` (``planned`` [P]: runs it was given so
+        far), none for padding or when no score needs an antagonist."""
         if not self.needs_antagonist:
             return np.zeros(np.asarray(restarts.valid).shape, np.int64)
         valid, replayed = np.asarray(restarts.valid), np.asarray(replayed)
-        more = np.where(np.asarray(cached_count) < self.max_seeds, 1, 0)
+        more = np.where(np.asarray(planned) < self.max_seeds, 1, 0)
         return np.where(valid, np.where(replayed, more, self.seeds), 0)
 
     def antagonist_returns(self, key, levels, seeds) -> np.ndarray:
@@ -127,15 +173,37 @@ class Curriculum:
     def prune(self, cache, keep_ids):
         return self._prune(cache, jnp.asarray(keep_ids, jnp.int32))
 
-    def cache_update(self, cache, ids, returns):
-        """`antagonist_cache.update`, ``ids``/``returns`` [n] padded to a bucket by id −1
-        (which the update skips), so it compiles once per bucket, not per n."""
+    def plan(self, cache, refresh: AntagonistRefresh) -> tuple[antagonist_cache.AntagonistCache, AntagonistJob | None]:
+        """The antagonist side of a hand-out, decided at once: forget the ids not in
+        ``refresh.keep_ids`` (so the cache's LRU eviction never reaches a live entry),
+        then book the runs `seeds_to_train` gives the handed-out levels. Returns the cache
+        and the job that trains those runs (None: nothing to train). Whoever trains the
+        job folds its returns in with `fold`, now or later: the cache it gives is the
+        same (see `antagonist_cache`)."""
+        cache = self.prune(cache, refresh.keep_ids)
+        restarts = refresh.restarts
+        ids = np.asarray(restarts.level_ids)
         padded, valid = _pad_ids(ids)
-        if not valid.any():
-            return cache
+        booked = np.asarray(self._planned(cache, padded))[valid]
+        seeds = self.seeds_to_train(restarts, refresh.replayed, booked)
+        if not seeds.any():
+            return cache, None
+        runs = np.zeros(padded.shape[0], np.int32)
+        runs[valid] = seeds
+        cache = self._reserve(cache, padded, runs)
+        idx = np.nonzero(seeds)[0]
+        job = AntagonistJob(key=np.asarray(refresh.key), levels=jax.device_get(take(restarts.levels, idx)),
+                            seeds=seeds[idx], run_ids=np.repeat(ids[idx], seeds[idx]).astype(np.int32))
+        return cache, job
+
+    def fold(self, cache, job: AntagonistJob, returns):
+        """The returns of ``job``'s runs (float32 [Σ seeds], as `antagonist_returns` gives
+        them) folded into the cache, padded to a bucket by id −1 so it compiles once per
+        bucket, not per job size."""
+        padded, valid = _pad_ids(job.run_ids)
         rets = np.zeros(valid.shape[0], np.float32)
         rets[valid] = np.asarray(returns, np.float32).reshape(-1)
-        return self._update(cache, padded, rets)
+        return self._fold(cache, padded, rets)
 
     def cache_lookup(self, cache, ids) -> tuple[np.ndarray, np.ndarray]:
         """``(mean [n], count [n])`` of ``ids`` [n], numpy."""
@@ -143,15 +211,9 @@ class Curriculum:
         mean, count = self._lookup(cache, padded)
         return np.asarray(mean)[valid], np.asarray(count)[valid]
 
-    def score_handed_out(self, key, cache, keep_ids, restarts: lt.Restarts, replayed):
-        """Forget the antagonists of levels not in ``keep_ids`` (`keep_ids` of the buffer:
-        so the cache's LRU eviction never reaches a live entry), then train and fold in
-        the runs `seeds_to_train` asks for the handed-out levels of ``restarts``
-        (``replayed`` [P]). The synchronous form of what the Ray scorers do."""
-        cache = self.prune(cache, keep_ids)
-        ids = np.asarray(restarts.level_ids)
-        seeds = self.seeds_to_train(restarts, replayed, self.cache_lookup(cache, ids)[1])
-        if not seeds.any():
+    def score_handed_out(self, cache, refresh: AntagonistRefresh):
+        """`plan`, train, `fold`: the synchronous form of what the Ray scorers do."""
+        cache, job = self.plan(cache, refresh)
+        if job is None:
             return cache
-        rets = self.antagonist_returns(key, restarts.levels, seeds)
-        return self.cache_update(cache, np.repeat(ids, seeds), rets)
+        return self.fold(cache, job, self.antagonist_returns(job.key, job.levels, job.seeds))

@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from groove_core import lifetimes as lt
+from groove_core import records
 from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.phases import merge_ended
@@ -65,6 +66,12 @@ class LearnerWorker:
     def pid(self) -> int:
         return os.getpid()
 
+    def node(self) -> str:
+        """The id of the Ray node this learner runs on."""
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
     def devices(self) -> list[str]:
         from services.runtime.devices import device_names
 
@@ -92,7 +99,7 @@ class LearnerWorker:
     def set_lifetimes(self, life: lt.Lifetimes) -> None:
         self.life = self._put_rows(life)
 
-    def start_fresh(self, restarts: lt.Restarts) -> None:
+    def start_fresh(self, restarts: records.Restarts) -> None:
         """Every row fresh (a replacement for a learner that died): ``restarts`` holds an
         entry for each of this learner's rows."""
         rows, valid = np.asarray(restarts.rows), np.asarray(restarts.valid)
@@ -115,12 +122,12 @@ class LearnerWorker:
         """``(level_ids [B], levels [B, ...])`` this learner's rows hold now."""
         return jax.device_get((self.life.level_ids, self.life.levels))
 
-    def restart(self, restarts: lt.Restarts | None) -> None:
+    def restart(self, restarts: records.Restarts | None) -> None:
         self.life = self.phase.restart(self.life, restarts, self.offset)
 
     # -- the learner phase ----------------------------------------------------------------
 
-    def step(self, eta, key, restarts: lt.Restarts | None = None):
+    def step(self, eta, key, restarts: records.Restarts | None = None):
         """Apply last step's ``restarts`` to this learner's rows, then the core's learner
         phase. Returns ``(summary, ended)``: summary = summed gradient, count, per-row
         metrics [B], the number of rows that ended, and the seconds of jitted work (for
@@ -164,10 +171,10 @@ class LevelBufferWorker:
         self.buffer = None
         # The antagonist refresh of the last hand-out, not yet handed to the book: it runs
         # in a follow-up call this actor makes to itself, after the reply that the
-        # coordinator waits for, so prune, cache updates and the scorer job's submission
-        # stay off the step's critical path. Every method applies it first, so nothing
-        # ever reads the cache without it.
-        self._deferred: tuple | None = None
+        # coordinator waits for, so planning it (prune, booking the runs) and submitting
+        # the scorer job stay off the step's critical path. Every method applies it
+        # first, so nothing ever reads the cache without it.
+        self._deferred: records.AntagonistRefresh | None = None
 
     def ready(self) -> bool:
         return True
@@ -188,7 +195,7 @@ class LevelBufferWorker:
         """Hand the deferred antagonist refresh to the book (idempotent)."""
         if self._deferred is not None:
             deferred, self._deferred = self._deferred, None
-            self.book.refresh(*deferred)
+            self.book.refresh(deferred)
 
     def _flush_later(self) -> None:
         try:
@@ -207,39 +214,31 @@ class LevelBufferWorker:
         buffer = buffer.replace(live_ids=np.asarray(live_ids, np.int32),
                                 next_id=np.int32(max(int(buffer.next_id), next_id)))
         self.set_state(buffer, cache)
-        ids = np.asarray(live_ids)
-        missing = self.curriculum.cache_lookup(self.book.cache(), ids)[1] == 0
         # (No levels: every learner died too; their rows restart as lost rows and are scored then.)
-        if self.curriculum.needs_antagonist and missing.any() and live_levels is not None:
-            rows = np.arange(ids.size, dtype=np.int32)
-            again = lt.Restarts(rows=rows, valid=missing, levels=live_levels, level_ids=ids, key=key)
-            self.book.refresh(key, self.curriculum.keep_ids(self.buffer), again, np.zeros(ids.size, bool))
+        if live_levels is not None:
+            again = self.curriculum.rescore(self.buffer, self.book.cache(), live_ids, live_levels, key)
+            if again is not None:
+                self.book.refresh(again)
 
     def curriculum_step(self, key, antagonist_key, lost_rows, *parts):
-        """One call for the curriculum half of a step: the curriculum phase on the
-        learners' `Ended` records (``parts``) and the ``lost_rows`` of learners that
-        died, then the antagonists of the handed-out levels started. Returns
-        ``(restarts, report)``: the `Restarts` for the learners (None when no row
-        restarts), and the ended rows' ``metrics``, the buffer's and the scorers'
-        ``stats``, the count of ``evaluated`` rows and the ``next_id`` of a fresh level."""
+        """One call for the curriculum half of a step (the core's `Curriculum.step`) on
+        the learners' `Ended` records (``parts``) and the ``lost_rows`` of learners that
+        died; the antagonist refresh it asks for is handed to the scorers just after this
+        call returns. Returns ``(restarts, report)``: the `Restarts` for the learners (None
+        when no row restarts), and the ended rows' ``metrics``, the buffer's and the
+        scorers' ``stats``, the count of ``evaluated`` rows and the ``next_id`` of a fresh
+        level."""
         self.flush()
         ended = merge_ended(parts, lost_rows, jax.tree.map(lambda a: a[0], self.buffer.levels))
-        report = {"metrics": {}, "evaluated": 0}
-        restarts = None
         if ended is not None:
-            ids = np.asarray(ended.level_ids)[np.asarray(ended.report)]
-            self.book.lookup(ids)  # waits for any of their scores still being trained
-            self.buffer, restarts, outcome = self.curriculum.phase(self.buffer, self.book.current(), ended, key)
-            self._deferred = (antagonist_key, self.curriculum.keep_ids(self.buffer), jax.device_get(restarts),
-                              outcome["replayed"])
-            report["metrics"] = step_metrics.ended(ended, outcome, self.curriculum.needs_antagonist)
-            report["evaluated"] = int(np.asarray(ended.evaluated).sum())
-            restarts = jax.device_get(restarts)
-        report["stats"] = self.stats()
-        report["next_id"] = int(self.buffer.next_id)
+            self.book.lookup(np.asarray(ended.level_ids)[np.asarray(ended.report)])  # waits for scores not in yet
+        half = self.curriculum.step(self.buffer, self.book.current(), ended, key, antagonist_key)
+        self.buffer, self._deferred = half.buffer, half.refresh
+        report = {"metrics": half.metrics, "evaluated": half.evaluated, "stats": self.stats(),
+                  "next_id": int(self.buffer.next_id)}
         if self._deferred is not None:
             self._flush_later()
-        return restarts, report
+        return half.restarts, report
 
     def stats(self) -> dict:
         out = step_metrics.buffer(self.buffer)  # the buffer itself is never deferred

@@ -19,6 +19,11 @@
   dead; replacements are sized from the CPUs free on the nodes left
   (`services.training.placement`), and one that Ray placed on the lost node before it
   was declared dead dies with it and is replaced again.
+* Replacements crowd the nodes that are left. When a node joins that holds none of the
+  run's learners (a lost server whose Ray node a supervisor started again, or a new one),
+  `Workers.rejoin` moves replacements onto it, as many as its free resources hold at the
+  run's own share, between steps: rows and all (nothing is lost or restarted), so the
+  run is back to its spread.
 Fault-path keys are the current key folded with a count of faults: not part of the
 uninterrupted run's key stream.
 
@@ -38,10 +43,14 @@ import numpy as np
 from services.training import placement
 
 
+MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
+
+
 @dataclasses.dataclass
 class FaultLog:
     dead: set = dataclasses.field(default_factory=set)  # learners found dead, not yet replaced
     learners_replaced: int = 0
+    learners_rejoined: int = 0  # replacements moved back onto a node that joined again
     buffer_restores: int = 0
     buffer_restored_from: int = -1  # the checkpoint step of the last restore (-1: none)
     lost_between: int = 0  # rows lost between steps (found by a snapshot), not yet reported
@@ -52,12 +61,14 @@ class FaultLog:
 
     def counts(self, buffer_stats: dict) -> dict:
         """The run's fault counts so far, as a checkpoint keeps them for a resumed run."""
-        return {"learners_replaced": self.learners_replaced, "buffer_restores": self.buffer_restores,
+        return {"learners_replaced": self.learners_replaced, "learners_rejoined": self.learners_rejoined,
+                "buffer_restores": self.buffer_restores,
                 "scorers_replaced": self.scorers_replaced_before + buffer_stats.get("scorer/replaced", 0)}
 
     def load(self, counts: dict) -> None:
         """Go on from a checkpoint's `counts` (none in a checkpoint of a fresh or older run)."""
         self.learners_replaced = int(counts.get("learners_replaced", 0))
+        self.learners_rejoined = int(counts.get("learners_rejoined", 0))
         self.buffer_restores = int(counts.get("buffer_restores", 0))
         self.scorers_replaced_before = int(counts.get("scorers_replaced", 0))
 
@@ -67,6 +78,7 @@ class FaultLog:
         out = {
             "scorer/replaced": counts["scorers_replaced"],
             "fault/learners_replaced": self.learners_replaced,
+            "fault/learners_rejoined": self.learners_rejoined,
             "fault/buffer_restores": self.buffer_restores,
             "fault/lost_lifetimes": lost_rows,  # this step's, and those lost since the last
             "fault/learners_answered": answered,  # learners whose gradient this step averaged
@@ -97,16 +109,22 @@ class Workers:
     """N learner actors of ``per_learner`` rows each and one buffer actor, with what their
     recovery needs: the last checkpoint's buffer and cache (``saved``, in the object store),
     the id counter, the buffer's stats and the current step key (``key``: the engine sets it
-    as its step commits). ``new_learner(i, cpus)`` and ``new_buffer(cpus)`` start actors
-    (``cpus`` None: the run's own share)."""
+    as its step commits). ``new_learner(i, cpus, node)`` and ``new_buffer(cpus)`` start actors
+    (``cpus`` None: the run's own share; ``node`` None: wherever placement puts it, else that
+    node's id). ``needs``: what one learner asks of a node (its CPUs, and GPUs when it has
+    them), for `rejoin`."""
 
-    def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float):
+    def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float,
+                 needs: dict | None = None):
         import ray
 
         self._new_learner, self._new_buffer = new_learner, new_buffer
         self.per_learner, self.cpu_share = per_learner, cpu_share
+        self.needs = needs or {"CPU": cpu_share}
+        self.displaced: set[int] = set()  # learners started as replacements: on whatever node had room
+        self._nodes_seen: frozenset = frozenset()  # the alive nodes at the last `rejoin` look
         self.log = FaultLog()
-        self.learners = [new_learner(i, None) for i in range(num_learners)]
+        self.learners = [new_learner(i, None, None) for i in range(num_learners)]
         self.buffer = new_buffer(None)
         ray.get(self.buffer.ready.remote())
         self._replace_until_ready(range(num_learners))
@@ -159,9 +177,10 @@ class Workers:
             cpus = placement.replacement_share(len(todo), self.cpu_share) if todo else None
             for i in todo:
                 kill(self.learners[i])
-                self.learners[i] = self._new_learner(i, cpus)
+                self.learners[i] = self._new_learner(i, cpus, None)
                 self.log.learners_replaced += 1
                 self.log.dead.discard(i)
+                self.displaced.add(i)
 
     def save(self, buffer_and_cache, step: int) -> None:
         """What a dead buffer is restored from: the last checkpoint's buffer and cache."""
@@ -270,10 +289,11 @@ class Workers:
         cpus = placement.replacement_share(len(dead), self.cpu_share)
         for i in dead:
             kill(self.learners[i])
-            self.learners[i] = self._new_learner(i, cpus)
+            self.learners[i] = self._new_learner(i, cpus, None)
             self.pending.append((i, self.learners[i].start_fresh.remote(restarts)))
             self.log.learners_replaced += 1
             self.log.dead.discard(i)
+            self.displaced.add(i)
 
     def recover_learners(self) -> None:
         """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
@@ -283,6 +303,52 @@ class Workers:
         k_curriculum, k_antagonist = (np.asarray(x) for x in jax.random.split(k))
         self.curriculum(k_curriculum, k_antagonist, [], dead, lost)
         self.log.lost_between += int(lost.size)
+
+    def rejoin(self) -> int:
+        """Between steps: move replacement learners onto nodes that hold none of the run's
+        learners, as many as each node's free resources hold at the run's share, with their
+        rows as they are. Looks only while there are replacements and only when the set of
+        alive nodes has changed since the last look (one GCS query a step, then). Returns
+        how many moved; a learner found dead meanwhile is left to the next step's recovery."""
+        if not self.displaced:
+            return 0
+        free = placement.free_by_node()
+        if frozenset(free) == self._nodes_seen:
+            return 0
+        self._nodes_seen = frozenset(free)
+        self.flush_restarts()
+        self.wait()
+        where = self.answers([lr.node.remote() for lr in self.learners])
+        moved = 0
+        for node in sorted(set(free) - set(where.values())):
+            units = lambda x: int(round(x * placement.UNITS))  # noqa: E731  (Ray's own resolution)
+            room = min(units(free[node].get(k, 0.0)) // units(v) for k, v in self.needs.items() if units(v) > 0)
+            for i in sorted(self.displaced - self.log.dead)[:room]:
+                moved += self._move(i, node)
+        return moved
+
+    def _move(self, i: int, node: str) -> int:
+        """Learner ``i`` onto ``node``: its rows read, a new actor there given them, the old
+        one ended. 0 (and nothing changed) when either is lost on the way."""
+        import ray
+
+        try:
+            life = ray.get(self.learners[i].lifetimes.remote())
+        except lost_errors():
+            self.log.dead.add(i)
+            return 0
+        new = self._new_learner(i, None, node)
+        try:
+            # Bounded: the node was seen with room, but it may go again, or fill, meanwhile.
+            ray.get(new.set_lifetimes.remote(life), timeout=MOVE_TIMEOUT_S)
+        except Exception:  # lost, unschedulable or timed out: the learner stays where it is
+            kill(new)
+            return 0
+        kill(self.learners[i])
+        self.learners[i] = new
+        self.displaced.discard(i)
+        self.log.learners_rejoined += 1
+        return 1
 
     def gather_lifetimes(self) -> list:
         """Every learner's rows (restarts applied), replacing learners found dead first."""

@@ -58,6 +58,24 @@ def node_cpus(free: bool = False) -> list[float]:
     return [float(per_node.get(node, {}).get("CPU", 0.0)) for node in alive]
 
 
+def on_node(node_id: str):
+    """Ray's strategy for an actor that must run on ``node_id`` (hard: it waits for that
+    node, or fails when the node is gone, rather than land on a crowded one)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    return NodeAffinitySchedulingStrategy(node_id, soft=False)
+
+
+def free_by_node() -> dict[str, dict[str, float]]:
+    """``{node id: {resource: amount free now}}`` for each alive node of the connected cluster."""
+    import ray
+    from ray._private.state import available_resources_per_node  # DeveloperAPI, as in `node_cpus`
+
+    per_node = available_resources_per_node()
+    return {n["NodeID"]: {k: float(v) for k, v in per_node.get(n["NodeID"], {}).items()}
+            for n in ray.nodes() if n["Alive"]}
+
+
 def run_share(count: int, capacities=None) -> float:
     """The CPU share of each of a run's ``count`` actors, at most 1: what fits on the
     nodes (``capacities``: the connected cluster's) without the largest one, or, on one

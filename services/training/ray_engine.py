@@ -22,10 +22,9 @@ its `Workers` holds the actors and the calls in flight on them.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
+from groove_core.metatrain import MetaTrainer, MetaTrainState, commit, trainer_for
 from services.config.job import TrainJobConfig
 from services.training import faults, placement, summaries
 from services.training.engine import StepClock
@@ -50,15 +49,18 @@ class RayEngine:
         self.scorers = [scorers.start_scorer(job.global_core(), cpu_share) for _ in range(job.num_scorers)]
         ray.get([a.ready.remote() for a in self.scorers])
 
-        def new_learner(i: int, cpus: float | None):
+        def new_learner(i: int, cpus: float | None, node: str | None):
             cls = learner_cls if cpus is None else learner_cls.options(num_cpus=cpus)
+            if node is not None:  # a rejoin: onto the node that came back, or nowhere
+                cls = cls.options(scheduling_strategy=placement.on_node(node))
             return cls.remote(job.global_core(), i * job.per_learner, job.per_learner)
 
         def new_buffer(cpus: float | None):
             cls = buffer_cls if cpus is None else buffer_cls.options(num_cpus=cpus)
             return cls.remote(job.global_core(), self.scorers, cpu_share)
 
-        self.workers = faults.Workers(new_learner, new_buffer, n, job.per_learner, cpu_share)
+        needs = {"CPU": cpu_share, "GPU": 1.0} if use_gpu else {"CPU": cpu_share}
+        self.workers = faults.Workers(new_learner, new_buffer, n, job.per_learner, cpu_share, needs)
         self._apply = jax.jit(self.trainer.apply_gradient)
         self.timings: dict[str, float] = {}  # seconds of the last step's phases
         self.consistent = True
@@ -118,6 +120,7 @@ class RayEngine:
         self.consistent = False
         w = self.workers
         clock = StepClock()
+        w.rejoin()  # replacements back onto a node that joined again (a no-op while none did)
         key, k_learn, k_curriculum, k_antagonist = (np.asarray(k) for k in self.trainer.step_keys(self.held.key))
         calls = w.step_learners(ray.put(jax.device_get(self.eta)), k_learn)
         clock.tick("dispatch")
@@ -136,11 +139,7 @@ class RayEngine:
             w.buffer_stats, evaluated = report["stats"], report["evaluated"]
             out.update(report["metrics"])
             clock.tick("curriculum")
-        # The step commits here, once every part of it has succeeded.
-        h = self.held
-        self.held = h.replace(eta=eta, opt_state=opt_state, key=key, step=h.step + 1,
-                              skipped_steps=h.skipped_steps + (1 - finite.astype(jnp.int32)),
-                              lifetimes_ended=h.lifetimes_ended + evaluated)
+        self.held = commit(self.held, eta, opt_state, key, finite, evaluated)  # every part succeeded
         w.key = self.held.key
         out.update(w.buffer_stats)
         out.update(w.metrics(int(lost.size), len(answers)))

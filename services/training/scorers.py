@@ -3,19 +3,19 @@
 V_φ(antagonist) of a level does not depend on η, so it can be trained the moment the
 level is handed out, by `Scorer` actors, while the learners run the next meta-steps;
 a lifetime lasts many meta-steps, so the score is normally there long before it is
-needed. The cache it lands in (the core's `AntagonistCache`) is a deterministic
-function of the *sequence* of refreshes (prune to the ids still stored or in flight,
-then fold in the handed-out levels' runs: the core's `Curriculum.score_handed_out`), and
-its LRU clock makes the order matter. So `ScoreBook` keeps the refreshes as a queue and
-applies them strictly in the order they were made, each as soon as its returns are in
-(or when someone needs them): a lookup waits only for the refreshes up to the last one
-that holds one of the asked ids, and only if their returns are not ready yet; a snapshot
-applies everything. How many runs a refresh asks for depends on the seeds already
-cached, never on their returns, so the book keeps that count itself (``_seeds``) and
-decides at once. Timing changes when the cache is updated, never what it holds when it
-is read, so a run with scorers equals the single-process run and resumes exactly.
+needed. The core decides everything about a refresh at once, on the buffer actor
+(`Curriculum.plan`: prune to the ids still stored or in flight, book the runs each
+handed-out level is owed, which depends on the runs booked before, never on a return);
+the scorers only train the job it gives, and `ScoreBook` folds the returns in
+(`Curriculum.fold`) strictly in the order the jobs were planned, so that a level's
+running mean adds its runs in the core's order. Each job is folded as soon as its
+returns are in, or when someone needs them: a lookup waits only for the jobs up to the
+last one that holds one of the asked ids, and only if their returns are not ready yet;
+a snapshot folds everything. A fold changes only its own ids' means and counts, so
+timing changes when the cache learns a return, never what it holds when it is read: a
+run with scorers equals the single-process run and resumes exactly.
 
-Each refresh is one job for one scorer, with the core's own batching and keys
+Each job goes to one scorer, with the core's own batching and keys
 (`Curriculum.antagonist_returns`), so the numbers are the core's, bit for bit. A scorer
 that dies is replaced and its job run again (same key, same levels, same numbers).
 """
@@ -33,7 +33,7 @@ import numpy as np
 
 from groove_core.curriculum.curriculum import Curriculum
 from groove_core.metatrain import MetaTrainConfig, trainer_for
-from groove_core.phases import take
+from groove_core.records import AntagonistJob, AntagonistRefresh
 from services.runtime.cluster import actor_env
 from services.training import placement
 
@@ -165,104 +165,78 @@ class RayPool:
 
 
 @dataclasses.dataclass
-class _Refresh:
+class _Pending:
     seq: int
-    keep: np.ndarray  # int32 [k]: ids that stay (stored + in flight)
-    ids: np.ndarray | None  # int32 [Σ seeds]: the level of each run of this refresh
-    job: tuple | None = None  # (key, levels, seeds): kept to rerun it
-    handle: Any = None
+    job: AntagonistJob  # kept to fold its returns in, and to rerun it if its scorer dies
+    handle: Any
 
 
 class ScoreBook:
-    """The antagonist cache of a run, with its refreshes queued in order (see the module
-    docstring). ``pool`` is a `LocalPool` or a `RayPool`."""
+    """The antagonist cache of a run, with the jobs of its refreshes folded in in order
+    (see the module docstring). ``pool`` is a `LocalPool` or a `RayPool`."""
 
     def __init__(self, curriculum: Curriculum, pool, cache=None):
         self.curriculum = curriculum
         self.pool = pool
-        self._queue: collections.deque[_Refresh] = collections.deque()
+        self._queue: collections.deque[_Pending] = collections.deque()
         self._seq = 0
         self.waits = 0  # lookups that had to wait for a score (timing, not results)
         self.wait_s = 0.0  # seconds those lookups spent waiting
         self.reset(cache)
 
     def reset(self, cache) -> None:
-        """Start from ``cache`` (a restored state); refreshes in flight are dropped."""
+        """Start from ``cache`` (a restored state); jobs in flight are dropped."""
         self._cache = cache
         self._queue.clear()
-        self._seeds: dict[int, int] = {}  # id -> runs cached or queued
-        if cache is not None:
-            ids, count = np.asarray(cache.ids), np.asarray(cache.count)
-            self._seeds = {int(i): int(c) for i, c in zip(ids, count) if i >= 0}
 
     @property
     def in_flight(self) -> int:
-        return sum(r.handle is not None for r in self._queue)
+        return len(self._queue)
 
-    def refresh(self, key, keep_ids, restarts, replayed) -> None:
-        """`Curriculum.score_handed_out`, deferred: forget ids not in ``keep_ids``, then
-        fold in the runs `Curriculum.seeds_to_train` asks for the handed-out levels of
-        ``restarts``. Returns at once; their training starts now."""
-        keep = np.asarray(keep_ids, np.int32)
-        kept = set(keep.tolist())
-        self._seeds = {i: c for i, c in self._seeds.items() if i in kept}
-        ids = np.asarray(restarts.level_ids)
-        seeds = self.curriculum.seeds_to_train(restarts, replayed, [self._seeds.get(int(i), 0) for i in ids])
-        r = _Refresh(self._seq, keep, None)
-        self._seq += 1
-        if seeds.any():
-            for i, n in zip(ids, seeds):
-                if n:
-                    self._seeds[int(i)] = self._seeds.get(int(i), 0) + int(n)
-            idx = np.nonzero(seeds)[0]
-            r.ids = np.repeat(ids[idx], seeds[idx]).astype(np.int32)
-            r.job = (np.asarray(key), jax.device_get(take(restarts.levels, idx)), seeds[idx])
-            r.handle = self.pool.submit(r.job)
-        self._queue.append(r)
+    def refresh(self, refresh: AntagonistRefresh) -> None:
+        """The core's `Curriculum.plan` of ``refresh`` applied to the cache now, and its
+        job submitted; its returns are folded in later, in order. Returns at once."""
+        self._cache, job = self.curriculum.plan(self._cache, refresh)
+        if job is not None:
+            self._queue.append(_Pending(self._seq, job, self.pool.submit(job[:3])))
+            self._seq += 1
         self._apply_ready()
 
     def lookup(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """``(mean [n], count [n])`` of ``ids`` as the core's cache would give them now,
-        waiting only for the refreshes that bring them."""
+        waiting only for the jobs that bring them."""
         ids = np.asarray(ids)
-        last = max((r.seq for r in self._queue if r.ids is not None and np.isin(r.ids, ids).any()), default=-1)
+        last = max((p.seq for p in self._queue if np.isin(p.job.run_ids, ids).any()), default=-1)
         self._apply_until(last)
         return self.curriculum.cache_lookup(self._cache, ids)
 
     def current(self):
-        """The cache with the refreshes applied so far (enough for the ids a `lookup`
-        just asked for: later refreshes never touch an id in flight)."""
+        """The cache with the jobs folded in so far (enough for the ids a `lookup` just
+        asked for: a later job never touches another id's entry)."""
         return self._cache
 
     def cache(self):
-        """The cache with every refresh applied (waits for all scoring in flight)."""
+        """The cache with every job folded in (waits for all scoring in flight)."""
         self._apply_until(self._seq)
         return self._cache
 
-    # -- applying, strictly in order --------------------------------------------------
-
-    def _ready(self, r: _Refresh) -> bool:
-        return r.handle is None or self.pool.ready(r.handle)
+    # -- folding in, strictly in order ------------------------------------------------
 
     def _apply_ready(self) -> None:
-        while self._queue and self._ready(self._queue[0]):
+        while self._queue and self.pool.ready(self._queue[0].handle):
             self._apply(self._queue.popleft())
 
     def _apply_until(self, seq: int) -> None:
         waited = False
         t0 = time.perf_counter()
         while self._queue and self._queue[0].seq <= seq:
-            r = self._queue.popleft()
-            waited |= not self._ready(r)
-            self._apply(r)
+            p = self._queue.popleft()
+            waited |= not self.pool.ready(p.handle)
+            self._apply(p)
         if waited:
             self.waits += 1
             self.wait_s += time.perf_counter() - t0
         self._apply_ready()
 
-    def _apply(self, r: _Refresh) -> None:
-        cache = self.curriculum.prune(self._cache, r.keep)
-        if r.handle is not None:
-            rets = self.pool.result(r.handle, r.job)
-            cache = self.curriculum.cache_update(cache, r.ids, rets)
-        self._cache = cache
+    def _apply(self, p: _Pending) -> None:
+        self._cache = self.curriculum.fold(self._cache, p.job, self.pool.result(p.handle, p.job[:3]))

@@ -155,13 +155,14 @@ def test_restart_touches_only_the_listed_rows_of_its_slice(trainer):
     levels and ids, age 0; every other row, entries of rows outside the slice, and the
     padding change nothing."""
     from groove_core import lifetimes as lt
+    from groove_core import records
     from groove_core.lpg.meta import init_agent_state
 
     whole = trainer.init().lifetimes
     life = jax.tree.map(lambda x: x[2:4], whole)
     other = trainer.init().lifetimes
     key = jax.random.PRNGKey(7)
-    restarts = lt.Restarts(
+    restarts = records.Restarts(
         rows=jnp.array([3, 0, 2, 3], jnp.int32), valid=jnp.array([True, True, False, False]),
         levels=jax.tree.map(lambda x: x[jnp.array([1, 3, 0, 0])], other.levels),
         level_ids=jnp.array([101, 103, 100, 100], jnp.int32), key=key,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from groove_core.phases import Ended, merge_ended, sum_gradients
+from groove_core.phases import merge_ended, sum_gradients
+from groove_core.records import Ended
 
 
 def test_sum_gradients_adds_learners_whatever_their_sizes():

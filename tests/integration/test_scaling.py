@@ -28,6 +28,7 @@ SHARDED = textwrap.dedent(
     """
     import json, jax, numpy as np
     from groove_core import lifetimes as lt
+    from groove_core import records
     from services.config import job as config
     from services.training.actors import LearnerWorker
     from groove_core.metatrain import trainer_for
@@ -41,7 +42,7 @@ SHARDED = textwrap.dedent(
     life = life.replace(age=np.where(np.array([True, False, False, True]), life.length - k_inner, 0).astype(np.int32))
     eta = jax.device_get(state.eta)
     k = [np.asarray(x) for x in jax.random.split(jax.random.PRNGKey(3), 3)]
-    restarts = lt.Restarts(rows=np.array([0, 3], np.int32), valid=np.ones(2, bool),
+    restarts = records.Restarts(rows=np.array([0, 3], np.int32), valid=np.ones(2, bool),
                            levels=jax.tree.map(lambda x: x[[1, 2]], life.levels),
                            level_ids=np.array([50, 51], np.int32), key=k[2])
     out = {}

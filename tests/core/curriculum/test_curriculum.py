@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from groove_core import lifetimes as lt
+from groove_core import records
+from groove_core.records import AntagonistRefresh
 from groove_core.metatrain import AntagonistConfig, trainer_for
 from services.config import job as config
 
@@ -23,7 +24,7 @@ def curriculum():
 
 def _handout(curriculum, ids, key=0):
     levels = jax.vmap(curriculum.generate)(jax.random.split(jax.random.PRNGKey(key), len(ids)))
-    return lt.Restarts(rows=jnp.arange(len(ids), dtype=jnp.int32), valid=jnp.ones(len(ids), bool), levels=levels,
+    return records.Restarts(rows=jnp.arange(len(ids), dtype=jnp.int32), valid=jnp.ones(len(ids), bool), levels=levels,
                        level_ids=jnp.asarray(ids, jnp.int32), key=jax.random.PRNGKey(key))
 
 
@@ -43,7 +44,8 @@ def test_replays_add_seeds_to_the_running_mean_up_to_the_cap(curriculum):
     keep = np.array([11], np.int32)
     counts, means = [], []
     for i, replayed in enumerate([False, True, True, True]):
-        cache = curriculum.score_handed_out(jax.random.PRNGKey(100 + i), cache, keep, r, np.array([replayed]))
+        refresh = AntagonistRefresh(jax.random.PRNGKey(100 + i), keep, r, np.array([replayed]))
+        cache = curriculum.score_handed_out(cache, refresh)
         mean, count = curriculum.cache_lookup(cache, [11])
         counts.append(int(count[0]))
         means.append(float(mean[0]))

@@ -80,24 +80,30 @@ def test_fields_a_score_does_not_need_may_stay_unset():
 
 @pytest.fixture(scope="module")
 def cache_fns():
-    return jax.jit(ac.update), jax.jit(ac.lookup)
+    return jax.jit(ac.reserve), jax.jit(ac.fold), jax.jit(ac.lookup)
+
+
+def _book_and_fold(reserve, fold, cache, ids, rets):
+    """Book one run per entry (an id twice: two runs), then fold their returns in."""
+    return fold(reserve(cache, ids, np.ones(len(ids), np.int32)), ids, rets)
 
 
 @SETTINGS
 @given(st.lists(st.tuples(st.integers(-1, 5), st.floats(-10, 10, width=32)), min_size=1, max_size=16))
 def test_cache_running_means(cache_fns, rows):
-    update, lookup = cache_fns
+    reserve, fold, lookup = cache_fns
     n = 16  # padded with id -1 so one compile serves every example
     ids = np.full(n, -1, np.int32)
     rets = np.zeros(n, np.float32)
     for i, (lid, r) in enumerate(rows):
         ids[i], rets[i] = lid, r
     cache = ac.init(8)
-    half = n // 2  # two calls, so entries persist across updates
-    cache = update(cache, ids[:half], rets[:half])
-    cache = update(cache, ids[half:], rets[half:])
+    half = n // 2  # two calls, so entries persist across folds
+    cache = _book_and_fold(reserve, fold, cache, ids[:half], rets[:half])
+    cache = _book_and_fold(reserve, fold, cache, ids[half:], rets[half:])
     query = np.arange(-1, 7, dtype=np.int32)
     mean, count = (np.asarray(x) for x in lookup(cache, query))
+    np.testing.assert_array_equal(np.asarray(ac.planned(cache, query)), count)  # every booked run came in
     for q, m, c in zip(query, mean, count):
         seen = [r for lid, r in rows if lid == q and q >= 0]
         assert c == len(seen)
@@ -107,27 +113,32 @@ def test_cache_running_means(cache_fns, rows):
             assert np.isnan(m)
 
 
-def test_cache_evicts_least_recently_updated_and_prunes():
+def test_cache_evicts_least_recently_booked_and_prunes():
     cache = ac.init(3)
-    cache = ac.update(cache, [10, 11, 12, 10], [1.0, 2.0, 3.0, 5.0])
-    cache = ac.update(cache, [13], [7.0])  # full: 11 was updated longest ago
+    cache = ac.reserve(cache, [10, 11, 12, 10], [1, 1, 1, 1])
+    cache = ac.fold(cache, [10, 11, 12, 10], [1.0, 2.0, 3.0, 5.0])
+    np.testing.assert_array_equal(ac.planned(cache, jnp.array([10, 11, 12, 13])), [2, 1, 1, 0])
+    cache = ac.reserve(cache, [13], [1])  # full: 11 was booked longest ago
     mean, count = ac.lookup(cache, jnp.array([10, 11, 12, 13]))
-    np.testing.assert_allclose(np.asarray(mean)[[0, 2, 3]], [3.0, 3.0, 7.0])
-    np.testing.assert_array_equal(count, [2, 0, 1, 1])
-    cache = ac.update(cache, [12, 14], [1.0, jnp.nan])  # a NaN return is skipped
-    assert int(ac.lookup(cache, jnp.array([14]))[1][0]) == 0
+    np.testing.assert_allclose(np.asarray(mean)[[0, 2]], [3.0, 3.0])
+    np.testing.assert_array_equal(count, [2, 0, 1, 0])  # 13 booked, nothing folded in yet
+    assert np.isnan(float(mean[3]))
+    cache = ac.fold(cache, [13, 11, 12, 14], [7.0, 9.0, jnp.nan, 1.0])  # 11, 14 unbooked; a NaN is skipped
+    np.testing.assert_array_equal(ac.lookup(cache, jnp.array([11, 12, 13, 14]))[1], [0, 1, 1, 0])
     pruned = ac.prune(cache, jnp.array([13, -1, 12]))
-    np.testing.assert_array_equal(ac.lookup(pruned, jnp.array([10, 12, 13]))[1], [0, 2, 1])
+    np.testing.assert_array_equal(ac.lookup(pruned, jnp.array([10, 12, 13]))[1], [0, 1, 1])
+    np.testing.assert_array_equal(ac.planned(pruned, jnp.array([10, 12, 13])), [0, 1, 1])
     assert int(ac.prune(cache, jnp.zeros(0, jnp.int32)).count.sum()) == 0
 
 
-def test_cache_round_trips_through_a_dict():
-    cache = ac.update(ac.init(4), [1, 2, 1], [1.0, 2.0, 4.0])
-    d = ac.to_dict(cache)
-    assert all(isinstance(v, np.ndarray) for v in d.values())
-    back = ac.from_dict({k: v.copy() for k, v in d.items()})
-    jax.tree.map(np.testing.assert_array_equal, back, cache)
-    # The restored cache carries on exactly like the original.
-    a = ac.update(back, [3, 1], [1.0, 1.0])
-    b = ac.update(cache, [3, 1], [1.0, 1.0])
-    jax.tree.map(np.testing.assert_array_equal, a, b)
+def test_a_late_fold_gives_the_cache_an_early_one_gives():
+    """What lets the scorers fold returns in whenever they arrive: booking the next
+    hand-out (prune, reserve, evict) before folding the last one's returns, or after,
+    ends in the same cache, leaf for leaf."""
+    start = ac.reserve(ac.init(2), [1, 2], [2, 1])
+    early = ac.fold(start, [1, 1, 2], [1.0, 3.0, 5.0])
+    early = ac.reserve(ac.prune(early, jnp.array([1, 3])), [3, 4], [2, 2])  # 2 pruned; 4 evicts 1 (booked first)
+    late = ac.reserve(ac.prune(start, jnp.array([1, 3])), [3, 4], [2, 2])
+    late = ac.fold(late, [1, 1, 2], [1.0, 3.0, 5.0])  # 1 and 2 are gone: their returns are dropped
+    jax.tree.map(np.testing.assert_array_equal, early, late)
+    assert sorted(np.asarray(late.ids).tolist()) == [3, 4] and int(late.count.sum()) == 0

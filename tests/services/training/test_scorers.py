@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from groove_core import lifetimes as lt
+from groove_core import records
+from groove_core.records import AntagonistRefresh
 from groove_core.metatrain import trainer_for
 from services.config import job as config
 from services.training.scorers import LocalPool, ScoreBook, Scorer
@@ -49,7 +50,7 @@ class HeldPool:
 def refreshes(trainer, count=8, seed=0):
     """Hand-outs like the loop's: N levels a time, most fresh with new ids, some replays
     of earlier ones (which add a seed); the ids of the last 5 hand-outs are kept (older
-    ones pruned). Each: (key, keep_ids, restarts, replayed)."""
+    ones pruned). Each an `AntagonistRefresh`."""
     rng = np.random.default_rng(seed)
     out, handed = [], []
     for i in range(count):
@@ -62,16 +63,16 @@ def refreshes(trainer, count=8, seed=0):
             ids[j] = rng.choice(np.concatenate(handed[-4:]))
         handed.append(ids)
         keep = np.unique(np.concatenate(handed[-5:]))
-        restarts = lt.Restarts(rows=np.arange(N, dtype=np.int32), valid=np.ones(N, bool), levels=levels,
+        restarts = records.Restarts(rows=np.arange(N, dtype=np.int32), valid=np.ones(N, bool), levels=levels,
                                level_ids=ids, key=np.asarray(keys[0]))
-        out.append((np.asarray(keys[0]), keep, restarts, replayed))
+        out.append(AntagonistRefresh(np.asarray(keys[0]), keep, restarts, replayed))
     return out
 
 
 def core_caches(trainer, args):
     cache, caches = trainer.init().cache, []
-    for key, keep, restarts, replayed in args:
-        cache = trainer.curriculum.score_handed_out(key, cache, keep, restarts, replayed)
+    for refresh in args:
+        cache = trainer.curriculum.score_handed_out(cache, refresh)
         caches.append(cache)
     return caches
 
@@ -81,14 +82,14 @@ def test_out_of_order_scores_give_the_core_cache(trainer):
     want = core_caches(trainer, args)
     pool = HeldPool(trainer.cfg)
     book = ScoreBook(trainer.curriculum, pool, trainer.init().cache)
-    assert any(a[3].any() for a in args)  # some replays add a seed
+    assert any(a.replayed.any() for a in args)  # some replays add a seed
     for i, a in enumerate(args):
-        book.refresh(*a)
+        book.refresh(a)
         if i == 3:
             # A lifetime on a level of refresh 2 ends: only refreshes 0..2 are waited for.
             # (Ids that refresh 3 does not replay; a replayed id waits for its new seed too.)
-            ids = args[2][2].level_ids[~args[2][3]]
-            ids = ids[~np.isin(ids, args[3][2].level_ids)]
+            ids = args[2].restarts.level_ids[~args[2].replayed]
+            ids = ids[~np.isin(ids, args[3].restarts.level_ids)]
             assert ids.size
             got = book.lookup(ids)
             ref = [np.asarray(x) for x in trainer_lookup(want[3], ids)]
@@ -114,7 +115,7 @@ def test_local_pool_is_the_synchronous_core(trainer):
     args = refreshes(trainer, count=3, seed=1)
     book = ScoreBook(trainer.curriculum, LocalPool(trainer.cfg), trainer.init().cache)
     for a, want in zip(args, core_caches(trainer, args)):
-        book.refresh(*a)
+        book.refresh(a)
         assert book.in_flight == 0
         assert_trees_equal(book.cache(), want)
     assert book.waits == 0

@@ -47,6 +47,11 @@ class StandInLearner:
     def lifetimes(self):
         return {"ids": self.ids, "fresh": self.fresh}
 
+    def node(self):
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
     def live(self):
         return self.ids, {"x": self.ids.astype(np.float32)}
 
@@ -101,8 +106,14 @@ def workers(ray_cluster):
 
     ray = ray_cluster
     learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
-    w = faults.Workers(lambda i, cpus: learner_cls.remote(i * PER_LEARNER, PER_LEARNER),
-                       lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1)
+    placed = []  # (learner index, node asked for) of every learner started
+
+    def new_learner(i, cpus, node):
+        placed.append((i, node))
+        return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
+
+    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1)
+    w.placed = placed
     w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=7, key=jax.random.PRNGKey(0))
     yield w
     w.close()
@@ -192,6 +203,33 @@ def test_an_actor_lost_while_the_run_starts_is_replaced_and_loses_nothing(worker
 
 def test_counts_go_on_from_a_checkpoint():
     log = faults.FaultLog()
-    log.load({"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 2})
-    assert log.counts({"scorer/replaced": 1}) == {"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 3}
-    assert log.counts({}) == {"learners_replaced": 3, "buffer_restores": 1, "scorers_replaced": 2}
+    log.load({"learners_replaced": 3, "learners_rejoined": 2, "buffer_restores": 1, "scorers_replaced": 2})
+    want = {"learners_replaced": 3, "learners_rejoined": 2, "buffer_restores": 1, "scorers_replaced": 3}
+    assert log.counts({"scorer/replaced": 1}) == want
+    assert log.counts({}) == {**want, "scorers_replaced": 2}
+
+
+def test_replacements_move_onto_a_node_that_joins_with_their_rows(workers, monkeypatch):
+    """`rejoin` is a no-op until the node set changes; then each node with none of the
+    run's learners takes as many replacements as its free resources hold, rows unchanged.
+    (One real node here: the joined node is a second name for the free resources; the
+    placement itself is checked across real nodes in tests/integration/test_nodes.py.)"""
+    import ray
+
+    from services.training import placement
+
+    kill(workers.learners[0])
+    workers.gather_lifetimes()  # learner 0 replaced between steps
+    assert 0 in workers.displaced
+    here = ray.get(workers.learners[1].node.remote())
+    monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}})
+    assert workers.rejoin() == 0  # the first look: every node holds a learner
+    before, rejoined = ids_of(workers), workers.log.learners_rejoined
+    monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}, "joined": {"CPU": 0.15}})
+    displaced = sorted(workers.displaced)
+    assert workers.rejoin() == 1  # room for one at the run's 0.1 CPU
+    assert workers.placed[-1] == (displaced[0], "joined")
+    assert ids_of(workers) == before  # moved with its rows: nothing restarted
+    assert workers.log.learners_rejoined == rejoined + 1 and displaced[0] not in workers.displaced
+    assert workers.rejoin() == 0  # nothing changed since
+    assert workers.metrics(lost_rows=0, answered=2)["fault/learners_rejoined"] == rejoined + 1
