@@ -49,6 +49,17 @@ def looks_like_run_id(ref: str) -> bool:
     return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
 
 
+def validated_steps(validation, levels: int | None = None, seeds: int | None = None):
+    """``validated(step)`` for a `RunRegistrar`: a step's validation IQM and interval from
+    the run's validation record (`services.retention.Validation`), None where it has none."""
+    def validated(step: int) -> dict | None:
+        if validation is None or step not in validation.scores:
+            return None
+        return {"iqm": validation.scores[step], "iqm_ci": validation.cis.get(step), "levels": levels, "seeds": seeds}
+
+    return validated
+
+
 def register_run(registrar, ckpt_dir: Path) -> list[tuple[str, str]]:
     """Register a run's best and last η (`services.tracking.registry.RunRegistrar`); ``[(alias, version)]``.
     What `groove train` does at the end of a run, and `groove sync` when the store was away then."""

@@ -90,7 +90,7 @@ def run_show(args) -> int:
                 f"{int(level.obj_valid.sum())} objects, max_steps {int(level.max_steps)}"
             )
             render_level(level, png, title=title)
-            line["png"] = str(png)
+            line["png"], line["svg"] = str(png), str(png.with_suffix(".svg"))
         if out is not None:
             out.write_text(json.dumps({"level": args.name, "seed": seed, **level_json(level)}, indent=1) + "\n")
             line["json"] = str(out)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services.cli.common import register_run, run_directory
+from services.cli.common import register_run, run_directory, validated_steps
 from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, UsageError, one_line
 
@@ -83,9 +83,12 @@ def _register(client, uri: str, run_id: str, directory: Path, spool) -> str | No
     name = spool.owed_registration()
     if name is None:
         return None
+    from services.retention import Validation
     from services.tracking.registry import RunRegistrar
 
-    registrar = RunRegistrar(client, uri, run_id, name, directory / "artifacts", directory / "artifacts" / "config.yaml")
+    artifacts = directory / "artifacts"
+    registrar = RunRegistrar(client, uri, run_id, name, artifacts, artifacts / "config.yaml",
+                             validated=validated_steps(Validation(directory)))
     try:
         done = register_run(registrar, directory)
     except Exception as e:

@@ -24,7 +24,8 @@ import time
 import warnings
 from pathlib import Path
 
-from services.cli.common import MetaTrainProgress, install_stop_signals, register_run, run_directory, show_warning
+from services.cli.common import (MetaTrainProgress, install_stop_signals, register_run, run_directory, show_warning,
+                                 validated_steps)
 from services.config.presets import DEFAULT_PRESET, PRESETS
 from services.runtime import disk, paths
 from services.runtime.cluster import connect_ray
@@ -55,6 +56,11 @@ def add_parser(sub) -> None:
                    help="continue a run from its last intact checkpoint (latest: the experiment's newest run)")
     p.add_argument("--num-learners", type=int, default=None, metavar="N", help="learners, each with num_lifetimes lifetimes")
     p.add_argument("--max-steps", type=int, default=None, metavar="N", help="total meta-steps of the run")
+    p.add_argument("--run-name", default=None, metavar="NAME", help="the MLflow run's name (default: PRESET-DATE-TIME)")
+    p.add_argument("--tag", metavar="KEY=VALUE", action="append", default=[], dest="tags",
+                   help="an MLflow tag on the run, e.g. --tag arm=groove; repeatable")
+    p.add_argument("--description", default=None, metavar="TEXT",
+                   help="the run's description (the MLflow run page's note)")
     p.set_defaults(run=run)
 
 
@@ -70,6 +76,27 @@ def _flags(args) -> dict:
     }
 
 
+def run_tags(args) -> dict[str, str]:
+    """The tags that ``--tag``, ``--run-name`` and ``--description`` put on the run (on a
+    resumed run too); UsageError, before anything starts, for a malformed or reserved one."""
+    tags = {}
+    for item in args.tags:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"--tag {item!r}: expected KEY=VALUE")
+        if key.startswith(("mlflow.", "groove.")):
+            raise UsageError(f"--tag {key}: keys under mlflow. and groove. are set by groove itself")
+        tags[key] = value
+    if args.run_name is not None:
+        if not args.run_name.strip():
+            raise UsageError("--run-name: empty")
+        tags["mlflow.runName"] = args.run_name
+    if args.description is not None:
+        tags["mlflow.note.content"] = args.description
+    return tags
+
+
 class _Plan:
     """What `run` resolved before touching Ray or MLflow."""
 
@@ -78,6 +105,7 @@ class _Plan:
         self.preset = preset
         self.resume_dir = resume_dir
         self.resume_meta = resume_meta
+        self.tags: dict[str, str] = {}  # from the command line (`run_tags`)
 
 
 def _plan(args) -> _Plan:
@@ -156,6 +184,7 @@ def run(args) -> int:
     # will want (set before anything initialises a JAX backend).
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     plan = _plan(args)  # UsageError (2) or a missing checkpoint (1): nothing started yet
+    plan.tags = run_tags(args)
     job = plan.job
     from services import tracking
     from services.config import job as config
@@ -189,17 +218,18 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         run_id = plan.resume_meta["run_id"]
         logged = tracking.reopen_run(client, run_id)
         ckpt_dir = plan.resume_dir
+        if plan.tags:
+            from mlflow.entities import RunTag
+
+            client.log_batch(run_id, tags=[RunTag(k, v) for k, v in plan.tags.items()])
     else:
         # A sqlite store would put artifacts in ./mlruns of whatever directory this runs
         # in (a job's temporary working dir): keep them next to the database instead.
         db = paths.sqlite_path(uri)
         artifact_location = (db.parent / "mlartifacts" / job.experiment).as_uri() if db is not None else None
-        # A job submitted with --working-dir runs in a copy without .git (Ray leaves it
-        # out): the submitter can pass the commit as GROOVE_GIT_COMMIT (docs/cluster.md).
-        commit = tracking.git_commit() or os.environ.get("GROOVE_GIT_COMMIT") or None
         tags = {"groove.preset": plan.preset, "groove.format_version": str(checkpoints.FORMAT_VERSION),
-                **tracking.source_tags(commit)}
-        run_name = f"{plan.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+                **tracking.source_tags(tracking.git_state()), **plan.tags}
+        run_name = tags.pop("mlflow.runName", None) or f"{plan.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
         try:
             run_id = tracking.start_run(client, job.experiment, run_name, tags, config.flat_params(job), artifact_location)
         except RuntimeFailure:
@@ -258,7 +288,10 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         if job.registry_model:
             from services.tracking.registry import RunRegistrar
 
-            registrar = RunRegistrar(client, uri, run_id, job.registry_model, artifacts, artifacts / "config.yaml")
+            registrar = RunRegistrar(client, uri, run_id, job.registry_model, artifacts, artifacts / "config.yaml",
+                                     validated=validated_steps(checkpointer.validation, job.metatest_levels,
+                                                               job.metatest_seeds),
+                                     flush=lambda: tracker.flush(timeout=10.0))
         if job.metatest_every:
             from services.training.periodic_metatest import PeriodicMetatest
 

@@ -17,7 +17,11 @@ port, for a tunnel from another local port), so a web page that rebinds its own 
 127.0.0.1 cannot read the store through the user's browser.
 
 The server runs tethered (`services.runtime.tether`): it stops when ``groove ui`` does, however
-``groove ui`` ends, SIGKILL included.
+``groove ui`` ends, SIGKILL included. Its own output (uvicorn's start lines, MLflow's
+warnings, the tracebacks of MLflow 3.18's assistant endpoint, which 500s without a
+provider configured and cannot be switched off) goes to ``ui.log`` in the groove home;
+no access log is written. The console gets groove's lines only: the URL once the server
+answers, with how long that took.
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ import os
 import socket
 import subprocess
 import sys
+import time
+import urllib.error
+import urllib.request
 
 from services.cli.common import interrupt_on_stop_signals
 from services.runtime import paths, tether
@@ -35,6 +42,7 @@ HOST = "127.0.0.1"
 DEFAULT_PORT = 5000
 # MLflow's own default would also admit private addresses (10.*, 192.168.*, ...).
 ALLOWED_HOSTS = "127.0.0.1,127.0.0.1:*,localhost,localhost:*"
+READY_TIMEOUT_S = 180.0  # how long to wait for the server's first answer before saying so
 
 
 def add_parser(sub) -> None:
@@ -52,7 +60,7 @@ def server_command(uri: str, port: int) -> list[str]:
     """The ``mlflow server`` command line for ``uri`` on loopback ``port``."""
     cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", uri,
            "--host", HOST, "--port", str(port), "--workers", "1", "--no-serve-artifacts",
-           "--allowed-hosts", ALLOWED_HOSTS]
+           "--allowed-hosts", ALLOWED_HOSTS, "--uvicorn-opts", "--no-access-log"]
     db = paths.sqlite_path(uri)
     if db is not None:
         cmd += ["--default-artifact-root", (db.parent / "mlartifacts").as_uri()]
@@ -88,17 +96,28 @@ def run(args) -> int:
     # Ctrl-C and SIGTERM stop it, even where SIGINT came in ignored (a test runner started
     # in the background by a shell hands SIG_IGN down to its children, and Python keeps it).
     proc = None
-    with interrupt_on_stop_signals():
+    log_path = paths.groove_home() / "ui.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with interrupt_on_stop_signals(), open(log_path, "ab") as log:
         try:
             # The tether holds the read end of stdin: when this process ends, by any means, the
             # server's process group is stopped. Its own session: a terminal's Ctrl-C reaches
             # this process only, which then stops the server in order.
+            t0 = time.monotonic()
             proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port)],
-                                    env=server_env(), stdin=subprocess.PIPE, start_new_session=True)
-            # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
-            # "mlflow.workflowType"); this query opens the model-training view, runs first.
-            print(f"groove ui: MLflow UI for {uri} at http://{HOST}:{args.port}/#/experiments?"
-                  "workflowType=machine_learning (Ctrl-C to stop)", flush=True)
+                                    env=server_env(), stdin=subprocess.PIPE, stdout=log, stderr=log,
+                                    start_new_session=True)
+            print(f"groove ui: starting the MLflow server for {uri} (its log: {log_path})", flush=True)
+            ready = _wait_ready(proc, args.port)
+            if ready:
+                # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage
+                # "mlflow.workflowType"); this query opens the model-training view, runs first.
+                print(f"groove ui: MLflow UI at http://{HOST}:{args.port}/#/experiments?"
+                      f"workflowType=machine_learning (ready in {time.monotonic() - t0:.0f} s; Ctrl-C to stop)",
+                      flush=True)
+            elif proc.poll() is None:
+                print(f"groove ui: no answer from the server after {READY_TIMEOUT_S:.0f} s; still waiting "
+                      f"(see {log_path})", flush=True)
             code = proc.wait()
         except KeyboardInterrupt:
             if proc is not None:
@@ -106,8 +125,23 @@ def run(args) -> int:
             print("groove ui: stopped", file=sys.stderr, flush=True)
             return 0
     if code != 0:
-        raise RuntimeFailure(f"the MLflow server exited with code {code}")
+        raise RuntimeFailure(f"the MLflow server exited with code {code}; its log: {log_path}")
     return 0
+
+
+def _wait_ready(proc: subprocess.Popen, port: int) -> bool:
+    """Whether the server answered ``/health`` within `READY_TIMEOUT_S` (False also when it
+    exited first)."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with urllib.request.urlopen(f"http://{HOST}:{port}/health", timeout=2) as r:
+                if r.status == 200:
+                    return True
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.25)
+    return False
 
 
 def _stop(proc: subprocess.Popen) -> None:

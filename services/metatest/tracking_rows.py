@@ -45,7 +45,7 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
     from services import tracking
     from services.runtime import paths
 
-    tags = dict(tags)
+    tags = {**tracking.source_tags(tracking.git_state(), "groove metatest"), **tags}
     exp_id = None
     if parent_run_id:
         try:

@@ -36,6 +36,7 @@ from services.tracking.store import (  # noqa: F401
     create_run,
     experiment_id,
     git_commit,
+    git_state,
     logged_steps,
     one_line,
     reopen_run,

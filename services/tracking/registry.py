@@ -1,10 +1,13 @@
 """η in the MLflow Model Registry: a run's learned rule as a versioned, aliased model.
 
-At the end of a run its best validated η and its latest η are logged as MLflow models
-(a `pyfunc` whose artifacts are the portable η file of `groove export-eta` and the run's
-config) and registered under one name (``registry_model``, default ``groove-eta``) with
-the aliases ``best`` and ``last`` (MLflow reserves ``latest``). The same version carries both when they are one
-checkpoint.
+A run's best validated η (as it becomes the best) and, at its end, its latest η are
+logged as MLflow models (a `pyfunc` whose artifacts are the portable η file of `groove
+export-eta` and the run's config) and registered under one name (``registry_model``,
+default ``groove-eta``) with the aliases ``best`` and ``last`` (MLflow reserves
+``latest``). The same version carries both when they are one checkpoint. Each model is
+named for its meta-step (``eta-step000800``) and logged *at* that step, so the model's
+page shows that step's validation metrics; its registered version carries a description
+(the step, the validation IQM with its interval, the run) and the same figures as tags.
 
 The pyfunc model trains an agent: its input is a table of ``env`` (a name `groove
 metatest --envs` accepts: ``dense``, ``heldout_003``, ``breakout``, …) and ``updates``
@@ -22,6 +25,7 @@ read η from such a model.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from pathlib import Path
 
@@ -93,17 +97,38 @@ def suite_of(name: str) -> tuple[str, str]:
     raise ValueError(f"no suite has an environment {name!r} ({'; '.join(errors)})")
 
 
-def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Path, Path]]) -> dict[str, str]:
+def describe(step: int, run_id: str, validation: dict | None) -> tuple[str, dict[str, str]]:
+    """The registered version's description and tags for the η of ``step``; ``validation``:
+    that step's ``{"iqm", "iqm_ci", "levels", "seeds"}`` (None: not validated). One agent
+    seed gives no interval (resampling one seed gives it back), and the text says so."""
+    tags = {"groove.step": str(step), "groove.run_id": run_id}
+    if validation is None:
+        return f"η at meta-step {step} of run {run_id}; not validated at that step.", tags
+    iqm, ci = validation["iqm"], validation.get("iqm_ci")
+    interval = f" [95% CI {ci[0]:.3f}, {ci[1]:.3f}]" if ci is not None and all(map(math.isfinite, ci)) else ""
+    if validation.get("seeds") == 1:
+        interval, ci = " [95% CI n/a (1 seed)]", None
+    levels = f" over {validation['levels']} levels" if validation.get("levels") else ""
+    tags["groove.validation_iqm"] = f"{iqm:.6g}"
+    if ci is not None and interval:
+        tags["groove.validation_iqm_ci"] = f"{ci[0]:.6g},{ci[1]:.6g}"
+    return (f"η at meta-step {step} of run {run_id}: validation IQM {iqm:.3f}{interval}{levels} "
+            "(A2C-normalised return on levels of the training distribution)."), tags
+
+
+def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Path, Path]], step: int,
+             validation: dict | None = None) -> dict[str, str]:
     """Log each of ``files`` (alias → (η file, config file), aliases sharing one η file
-    share a version) as an MLflow model of the run, register it under ``name`` and set
-    the aliases; returns alias → version."""
+    share a version), the η of meta-step ``step``, as an MLflow model of the run at that
+    step, register it under ``name`` (described by `describe`) and set the aliases;
+    returns alias → version."""
     import mlflow
 
     with fluent_uri(uri):
-        return _register(client, run_id, name, files, mlflow)
+        return _register(client, run_id, name, files, mlflow, step, validation)
 
 
-def _register(client, run_id: str, name: str, files, mlflow) -> dict[str, str]:
+def _register(client, run_id: str, name: str, files, mlflow, step: int, validation) -> dict[str, str]:
     try:
         client.get_registered_model(name)
     except Exception:
@@ -114,13 +139,17 @@ def _register(client, run_id: str, name: str, files, mlflow) -> dict[str, str]:
     for alias, (eta_file, config_file) in files.items():
         if eta_file not in versions:
             with mlflow.start_run(run_id=run_id):
+                # At its step: MLflow links the run's metrics of that step (in the store by
+                # now) to the model, which is what its page shows.
                 info = mlflow.pyfunc.log_model(
-                    name=f"eta-{alias}", python_model=str(Path(__file__).with_name("eta_model.py")),
+                    name=f"eta-step{step:06d}", python_model=str(Path(__file__).with_name("eta_model.py")),
                     artifacts={ETA_ARTIFACT: str(eta_file), CONFIG_ARTIFACT: str(config_file)},
-                    pip_requirements=[], input_example=None,
+                    pip_requirements=[], input_example=None, step=int(step),
                 )
+            description, tags = describe(step, run_id, validation)
             mv = client.create_model_version(name, source=info.model_uri, run_id=run_id, model_id=info.model_id,
-                                             tags={"groove.alias_at_creation": alias})
+                                             description=description,
+                                             tags={**tags, "groove.alias_at_creation": alias})
             versions[eta_file] = mv.version
         client.set_registered_model_alias(name, alias, versions[eta_file])
         out[alias] = versions[eta_file]
@@ -131,11 +160,16 @@ class RunRegistrar:
     """One run's registrations: ``register(alias, step, rule, eta)`` exports the η of
     ``step`` once, logs it as a model version once, and points ``alias`` at that version.
     The validation hook calls it for ``best`` whenever the best changes; the end of the run
-    for ``best`` and ``last``."""
+    for ``best`` and ``last``. ``validated(step)`` gives a step's validation figures
+    (`describe`'s), or None; ``flush()`` puts the run's metrics logged so far in the store
+    (so that the model logged at a step finds that step's metrics there)."""
 
-    def __init__(self, client, uri: str, run_id: str, name: str, directory: Path, config_file: Path):
+    def __init__(self, client, uri: str, run_id: str, name: str, directory: Path, config_file: Path,
+                 validated=None, flush=None):
         self.client, self.uri, self.run_id, self.name = client, uri, run_id, name
         self.directory, self.config_file = Path(directory), Path(config_file)
+        self.validated = validated or (lambda step: None)
+        self.flush = flush or (lambda: True)
         self.versions: dict[int, str] = {}  # meta-step -> model version
 
     def register(self, alias: str, step: int, rule, eta, info: dict | None = None) -> str:
@@ -144,8 +178,9 @@ class RunRegistrar:
         if step not in self.versions:
             path = export_eta(self.directory / f"eta_step{step:06d}.groove", rule, eta,
                               {"run_id": self.run_id, "step": int(step), "tracking_uri": self.uri, **(info or {})})
+            self.flush()
             self.versions[step] = register(self.client, self.uri, self.run_id, self.name,
-                                           {alias: (path, self.config_file)})[alias]
+                                           {alias: (path, self.config_file)}, step, self.validated(step))[alias]
         else:
             self.client.set_registered_model_alias(self.name, alias, self.versions[step])
         return self.versions[step]

@@ -29,16 +29,37 @@ MAX_PARAMS = 100  # ... and on params per call
 MAX_TAG = 8000  # ... and on the length of a tag value
 
 
-def git_commit(start: Path | None = None) -> str | None:
-    """The commit of the checkout holding this code (or ``start``), if there is one."""
-    here = start or Path(__file__).resolve().parent
+def _git(here: Path, *args: str) -> str | None:
     try:
-        out = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
-        )
+        out = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def git_commit(start: Path | None = None) -> str | None:
+    """The commit of the checkout holding this code (or ``start``), if there is one."""
+    return _git(start or Path(__file__).resolve().parent, "rev-parse", "HEAD") or None
+
+
+def git_state(start: Path | None = None) -> dict[str, str]:
+    """The checkout's ``commit``, ``branch`` (absent when detached) and ``dirty`` ("true"
+    when tracked files differ from the commit: the run's code is not the commit's), as far
+    as there is a checkout; a job submitted without .git may pass its commit as
+    ``$GROOVE_GIT_COMMIT`` (docs/cluster.md)."""
+    here = start or Path(__file__).resolve().parent
+    commit = git_commit(here)
+    if commit is None:
+        env = os.environ.get("GROOVE_GIT_COMMIT")
+        return {"commit": env} if env else {}
+    out = {"commit": commit}
+    branch = _git(here, "rev-parse", "--abbrev-ref", "HEAD")
+    if branch and branch != "HEAD":
+        out["branch"] = branch
+    status = _git(here, "status", "--porcelain", "--untracked-files=no")
+    if status is not None:
+        out["dirty"] = "true" if status else "false"
+    return out
 
 
 def connect(uri: str):
@@ -131,17 +152,24 @@ def experiment_id(client, name: str, artifact_location: str | None = None) -> st
     return client.create_experiment(name, artifact_location=artifact_location, tags=EXPERIMENT_KIND)
 
 
-def source_tags(commit: str | None) -> dict[str, str]:
-    """What the UI's "Source" shows: the entry point, the kind of run, and the commit."""
+def source_tags(git: dict[str, str], entry: str = "groove train") -> dict[str, str]:
+    """What the UI's "Source" shows: the entry point, the kind of run, the user, and the
+    checkout (`git_state`: commit, branch, and whether it had uncommitted changes)."""
     import getpass
 
-    tags = {"mlflow.source.name": "groove train", "mlflow.source.type": "JOB" if os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") else "LOCAL"}  # set in a `ray job submit` driver
+    # RAY_JOB_CONFIG_JSON_ENV_VAR is set in a `ray job submit` driver.
+    kind = "JOB" if os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") else "LOCAL"
+    tags = {"mlflow.source.name": entry, "mlflow.source.type": kind}
     try:
         tags["mlflow.user"] = getpass.getuser()
     except Exception:  # no user name in a bare container
         pass
-    if commit:
-        tags["mlflow.source.git.commit"] = commit
+    if git.get("commit"):
+        tags["mlflow.source.git.commit"] = git["commit"]
+    if git.get("branch"):
+        tags["mlflow.source.git.branch"] = git["branch"]
+    if git.get("dirty"):
+        tags["groove.git_dirty"] = git["dirty"]
     return tags
 
 

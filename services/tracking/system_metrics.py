@@ -1,5 +1,8 @@
 """CPU, memory and (where NVML finds one) GPU use of the driver's machine, as MLflow system
-metrics (``system/…``, what the UI's system-metrics view shows).
+metrics (``system/…``, what the UI's system-metrics view shows), and beside them the share
+that is this run's own: the driver and every process under it (`ProcessMonitor`: with the
+embedded Ray, its raylet and the run's actors too), so that a researcher sharing a machine
+does not read other jobs' memory as a leak.
 
 MLflow's own `SystemMetricsMonitor` sends through a client of its own and gives up for
 the rest of the run at the first failed call, so an MLflow outage would end the series.
@@ -14,12 +17,58 @@ from __future__ import annotations
 import threading
 
 
+class ProcessMonitor:
+    """This process and its descendants, in MLflow's collector shape (``collect_metrics``,
+    ``aggregate_metrics``, ``clear_metrics``): their resident memory, CPU (percent of one
+    core, summed, since the last sample) and count."""
+
+    def __init__(self, pid: int | None = None):
+        import psutil
+
+        self.root = psutil.Process(pid)
+        self._seen: dict = {}  # pid -> psutil.Process, so each CPU figure is since its last sample
+        self._sample: dict[str, float] = {}
+
+    def _tree(self) -> list:
+        import psutil
+
+        try:
+            procs = [self.root, *self.root.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return []
+        # The same Process objects as last time: cpu_percent() measures from their previous call.
+        tree = [self._seen.get(p.pid, p) for p in procs]
+        self._seen = {p.pid: p for p in tree}
+        return tree
+
+    def collect_metrics(self) -> None:
+        import psutil
+
+        rss = cpu = 0.0
+        count = 0
+        for p in self._tree():
+            try:
+                rss += p.memory_info().rss
+                cpu += p.cpu_percent(None)
+                count += 1
+            except (psutil.NoSuchProcess, psutil.AccessDenied):  # ended between the listing and now
+                continue
+        self._sample = {"run_processes_memory_megabytes": rss / 2**20, "run_processes_cpu_percentage": cpu,
+                        "run_processes": float(count)}
+
+    def aggregate_metrics(self) -> dict[str, float]:
+        return dict(self._sample)
+
+    def clear_metrics(self) -> None:
+        self._sample = {}
+
+
 class SystemMetrics:
     def __init__(self, tracker, interval_s: float, first_step: int = 0):
         from mlflow.system_metrics.metrics.cpu_monitor import CPUMonitor
 
         self.tracker, self.interval_s, self.step = tracker, interval_s, first_step
-        self.monitors = [CPUMonitor()]
+        self.monitors = [CPUMonitor(), ProcessMonitor()]
         try:
             from mlflow.system_metrics.metrics.gpu_monitor import GPUMonitor
 
@@ -32,7 +81,7 @@ class SystemMetrics:
 
     @property
     def gpu(self) -> bool:
-        return len(self.monitors) > 1
+        return len(self.monitors) > 2
 
     def _loop(self) -> None:
         while True:

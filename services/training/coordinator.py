@@ -218,7 +218,7 @@ def top_levels(state: MetaTrainState, k: int):
 
 
 def render_top_levels(state: MetaTrainState, k: int, directory: Path) -> Path | None:
-    """PNGs of the buffer's highest-score levels in ``directory``; None when it is empty."""
+    """Pictures (PNG and SVG) of the buffer's highest-score levels in ``directory``; None when it is empty."""
     from groove_core.envs.render import render_level
 
     levels = top_levels(state, k)

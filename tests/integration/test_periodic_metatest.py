@@ -52,6 +52,7 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
     assert [r["step"] for r in raw] == list(range(1, 9)) and "meta/loss" in raw[0]["metrics"]
     data = client.get_run(run.info.run_id).data
     assert data.metrics["system/cpu_utilization_percentage"] >= 0 and "system/system_memory_usage_megabytes" in data.metrics
+    assert data.metrics["system/run_processes"] >= 1 and data.metrics["system/run_processes_memory_megabytes"] > 0
     assert [m.step for m in client.get_metric_history(run.info.run_id, "throughput/first_step_s")] == [1]
     assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "throughput/seconds_per_step")) == list(range(2, 9))
     assert data.tags["mlflow.source.name"] == "groove train" and data.tags["mlflow.source.type"] == "LOCAL"
@@ -70,6 +71,19 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
         (tmp_path / alias).mkdir()
         eta_file = registry.download_eta(f"models:/groove-eta@{alias}", uri, tmp_path / alias)
         assert read_eta_file(eta_file)[0]["source"]["step"] == step
+    # What the registry's pages show: each version the model of its own step, logged at
+    # that step with that step's validation metrics, and described by them.
+    for version, step in ((best_version, best), (last_version, 8)):
+        # (The sqlite registry keeps the model's id only in the version's source, models:/m-….)
+        model = client.get_logged_model(version.model_id or version.source.removeprefix("models:/"))
+        assert model.name == f"eta-step{step:06d}"
+        shown = {m.key: m.value for m in model.metrics if m.step == step}
+        assert shown["validation/gridworld_iqm"] == scores[step]
+        assert {m.step for m in model.metrics} == {step}
+        assert f"meta-step {step} of run {run.info.run_id}: validation IQM {scores[step]:.3f}" in version.description
+        assert "[95% CI n/a (1 seed)] over 2 levels" in version.description
+        assert version.tags["groove.step"] == str(step)
+        assert float(version.tags["groove.validation_iqm"]) == pytest.approx(scores[step], rel=1e-5)
     # The last line says the best validation IQM and its step; one validation seed gives
     # no interval (resampling it gives it back), and the line says so.
     last = out.strip().splitlines()[-1]

@@ -19,12 +19,15 @@ import pytest
 from PIL import Image
 
 from groove_core.metatrain import trainer_for
+from services import tracking
 from services.config import job as config
 from services.runtime import paths
 from services.checkpoints import Checkpointer
 from services.cli import main
 
 from cli_checks import one_line_error, signal_console_train
+
+REPO = Path(__file__).resolve().parents[2]
 
 REQUIRED_METRICS = (
     "meta/loss",
@@ -64,7 +67,8 @@ def store(tmp_path_factory):
 def smoke(store):
     """One uninterrupted smoke run (6 meta-steps, checkpoints every 3)."""
     uri, _ = store
-    code, out, err = train("--preset", "smoke", "--tracking-uri", uri)
+    code, out, err = train("--preset", "smoke", "--tracking-uri", uri, "--run-name", "smoke-check",
+                           "--tag", "arm=groove", "--tag", "note=a=b", "--description", "what this run checks")
     assert code == 0, err
     run_id, ckpt = started(out)
     return run_id, ckpt, out
@@ -94,6 +98,13 @@ def test_smoke_run_is_tracked_and_checkpointed(smoke, store):
     assert "learners see 1 learner × 1 cpu:cpu" in out
     assert run.data.tags["groove.learner_devices"] == "1 learner × 1 cpu:cpu"
     assert run.data.tags["groove.learner_platforms"] == "cpu" and run.data.tags["groove.jax_version"] == jax.__version__
+    # The command line's name, tags and description, and the checkout the code came from.
+    assert run.info.run_name == "smoke-check" and run.data.tags["mlflow.note.content"] == "what this run checks"
+    assert run.data.tags["arm"] == "groove" and run.data.tags["note"] == "a=b"
+    git = tracking.git_state(REPO)
+    assert run.data.tags["mlflow.source.git.commit"] == git["commit"]
+    assert run.data.tags.get("mlflow.source.git.branch") == git.get("branch")
+    assert run.data.tags["groove.git_dirty"] == git["dirty"] in ("true", "false")
     for name in REQUIRED_METRICS:
         steps = [m.step for m in client.get_metric_history(run_id, name)]
         assert steps and set(steps) <= set(range(1, 7)), (name, steps)
@@ -113,8 +124,9 @@ def test_smoke_run_is_tracked_and_checkpointed(smoke, store):
     assert config.from_dict(__import__("yaml").safe_load(local.read_text())) == job
     pointer = Path(client.download_artifacts(run_id, "checkpoints.txt")).read_text()
     assert str(ckpt) in pointer
-    pngs = [a.path for a in client.list_artifacts(run_id, "levels/step_000006")]
-    assert pngs and all(p.endswith(".png") for p in pngs)
+    pictures = [a.path for a in client.list_artifacts(run_id, "levels/step_000006")]
+    pngs = [p for p in pictures if p.endswith(".png")]
+    assert pngs and sorted(pictures) == sorted(pngs + [p[:-4] + ".svg" for p in pngs])  # each with its SVG
     with Image.open(client.download_artifacts(run_id, pngs[0])) as img:
         assert img.format == "PNG" and img.size[0] > 100
     assert not (ckpt / "unsent_metrics.jsonl").exists()  # everything reached the store
@@ -163,6 +175,8 @@ def test_resume_by_directory(smoke, store, tmp_path, trainer):
         (["--preset", "smoke", "-o", "curriculum.replay_prob=1.5"], 2, "'curriculum.replay_prob'"),
         (["--preset", "smoke", "-o", "meta.num_envs=lots"], 2, "'meta.num_envs' must be an integer"),
         (["--preset", "smoke", "--max-steps", "0"], 2, "'max_steps'"),
+        (["--preset", "smoke", "--tag", "arm"], 2, "--tag 'arm': expected KEY=VALUE"),
+        (["--preset", "smoke", "--tag", "mlflow.user=me"], 2, "keys under mlflow. and groove. are set by groove"),
         (["--preset", "tiny"], 2, "invalid choice"),
         (["--preset", "smoke", "-o", "learner_device=gpu"], 2, "'num_learners': 1 GPU learners but the cluster has 0 GPUs"),
         (["--resume", "/nonexistent/groove/run"], 1, "--resume /nonexistent/groove/run"),

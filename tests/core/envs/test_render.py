@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from xml.etree import ElementTree
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -43,6 +45,22 @@ def test_render_handcrafted_level_writes_a_png(tmp_path, name):
     rewards = [o[0] for o in HANDCRAFTED_SPECS[name][1]]
     assert greenish(a).any() == any(r > 0 for r in rewards)
     assert reddish(a).any() == any(r < 0 for r in rewards)
+    # At 150 dpi, as every figure, and an SVG of the same picture beside it.
+    assert tuple(round(d) for d in back.info["dpi"]) == (150, 150)
+    svg = ElementTree.parse(out.with_suffix(".svg")).getroot()
+    assert (int(svg.get("width")), int(svg.get("height"))) == img.size
+    texts = [t.text for t in svg.iter("{http://www.w3.org/2000/svg}text")]
+    assert "S" in texts and {f"{r:+.2f}" for r in rewards} <= set(texts)
+
+
+def test_the_key_names_walls_only_on_a_level_that_has_them():
+    def key(level):
+        (text,) = [sh[2] for sh in render._scene(level, "t")[1] if sh[0] == "text" and sh[2].startswith("S start")]
+        return text
+
+    walled, open_level = parse_level("random", 3), handcrafted_level("dense", 0)
+    assert np.asarray(walled.walls).any() and not np.asarray(open_level.walls).any()
+    assert key(walled) == "S start, dark wall" and key(open_level) == "S start"
 
 
 def test_render_without_path_returns_an_image_only(tmp_path, monkeypatch):

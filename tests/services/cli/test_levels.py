@@ -45,7 +45,8 @@ def test_show_writes_a_png(capsys, tmp_path):
     png = tmp_path / "long.png"
     code, out, err = run(capsys, "show", "long", "--seed", "1", "--png", str(png))
     assert code == 0, err
-    assert one_json_line(out) == {"level": "long", "seed": 1, "png": str(png)}
+    assert one_json_line(out) == {"level": "long", "seed": 1, "png": str(png), "svg": str(png.with_suffix(".svg"))}
+    assert png.with_suffix(".svg").read_text().startswith("<svg")
     img = Image.open(png)
     assert img.format == "PNG" and img.size == render.render_level(handcrafted_level("long", 1)).size
     code, out, _ = run(capsys, "show", "random:5", "--png", str(tmp_path / "r.png"))

@@ -55,7 +55,8 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
 
     rule = LPGRule(hidden=8)
     eta_file = export_eta(tmp_path / "eta.groove", rule, untrained_eta(rule, 0), {"method": "lpg"})
-    versions = registry.register(client, uri, run_id, "groove-eta", {"best": (eta_file, tmp_path / "config.yaml")})
+    versions = registry.register(client, uri, run_id, "groove-eta", {"best": (eta_file, tmp_path / "config.yaml")},
+                                 step=0)
 
     port = free_port()
     exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
@@ -102,6 +103,12 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert f"http://127.0.0.1:{port}/#/experiments?workflowType=machine_learning" in out and "Traceback" not in err
+    # A quiet console: groove's lines only, the URL once the server answers; the server's
+    # own output in its log, without an access line per request.
+    assert "ready in" in out and "GET /" not in out + err and "uvicorn" not in out + err.lower()
+    log = (paths.groove_home() / "ui.log").read_text()
+    assert "Uvicorn running" in log or "Application startup complete" in log
+    assert "GET /api/2.0/mlflow/runs/get" not in log
     assert not psutil.wait_procs(server, timeout=30)[1]  # the tether and the server's processes are gone
     with socket.socket() as s:  # nothing listens there any more (TIME_WAIT aside)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
