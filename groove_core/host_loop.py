@@ -19,6 +19,7 @@ import numpy as np
 
 from groove_core.agents import distributions
 from groove_core.rollout import Rollout
+from groove_core.rules import optim
 
 
 class ReturnTracker:
@@ -54,7 +55,7 @@ def train_on_host(venv, obs, agent, rule, meta_params, key, *, num_updates: int,
     num_envs = venv.num_envs
     key, k_init = jax.random.split(key)
     agent_params = agent.init(k_init, jnp.asarray(obs))
-    opt_state = rule.init(agent_params)
+    opt_state = optim.init_state(rule, agent_params)
 
     @jax.jit
     def act(agent_params, key, obs):
@@ -63,7 +64,7 @@ def train_on_host(venv, obs, agent, rule, meta_params, key, *, num_updates: int,
 
     @jax.jit
     def update(key, agent_params, opt_state, rollout, meta_params):
-        return rule.update(key, agent, agent_params, opt_state, rollout, meta_params)
+        return optim.update(rule, key, agent, agent_params, opt_state, rollout, meta_params)
 
     obs_buf = np.zeros((rollout_len + 1, num_envs) + np.shape(obs)[1:], np.asarray(obs).dtype)
     actions = np.zeros((rollout_len, num_envs), np.int32)

@@ -48,21 +48,18 @@ from groove_core.rules.a2c import A2C
 
 @dataclasses.dataclass(frozen=True)
 class CurriculumConfig:
+    """The run's curriculum. The buffer's knobs default to `LevelSampler`'s own (one
+    default per knob; why β = 1 is said there)."""
+
     score: str = "algorithmic_regret"  # see curriculum.scores.SCORE_FUNCTIONS
-    capacity: int = 4000
-    replay_prob: float = 0.5
+    capacity: int = LevelSampler.capacity
+    replay_prob: float = LevelSampler.replay_prob
     # Levels stored before replay starts, as a fraction of capacity; None: the number of
     # lifetimes (with fewer, replays could not all be distinct from the levels in flight).
     min_fill: float | None = None
-    prioritisation: str = "rank"
-    # β of the rank prioritisation, P_S ∝ rank^(−1/β). Not PLR's Procgen 0.1: measured on a
-    # cpu-preset run (docs/results.md, "Curriculum defaults"), rank^(−10) puts the replay
-    # mass on the top few levels, which are then in flight and excluded, and what is left is
-    # so small that the staleness term decides (1/Σp² ≈ 113 of 162 candidates, the top level
-    # 1.8 %); β = 1 keeps a clear preference for high-regret levels among those not in flight
-    # (1/Σp² ≈ 38, the top level 10 %) without concentrating on one (β = 0.3: 37 %).
-    temperature: float = 1.0
-    staleness_coef: float = 0.1
+    prioritisation: str = LevelSampler.prioritisation
+    temperature: float = LevelSampler.temperature  # β of the rank prioritisation, P_S ∝ rank^(−1/β)
+    staleness_coef: float = LevelSampler.staleness_coef
 
     def sampler(self, num_lifetimes: int = 1) -> LevelSampler:
         replay = self.replay_prob if scores.uses_replay(self.score) else 0.0

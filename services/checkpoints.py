@@ -35,7 +35,9 @@ from services.retention import Validation
 
 # 2: the meta-step's phases (per-row keys by global row, the buffer's in-flight record,
 # Lifetimes.full); a version-1 checkpoint is refused with one line.
-FORMAT_VERSION = 2
+# 3: the antagonist cache books the runs it asked for (``planned``) apart from those folded
+# in, and the critic of LPG's meta-objective keeps the one optimiser step's state.
+FORMAT_VERSION = 3
 
 
 class FormatMismatch(ValueError):

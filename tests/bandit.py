@@ -8,6 +8,7 @@ import jax.numpy as jnp
 
 from groove_core.agents.networks import make_agent
 from groove_core.envs.gridworld import GridWorld
+from groove_core.rules import optim
 
 
 def bandit_rollout(agent, params, key, num_envs=64):
@@ -29,8 +30,8 @@ def bandit_return(rule, updates=10):
     """P(action 1) of a tabular agent after ``updates`` A2C/PPO updates on the bandit."""
     agent = make_agent("tabular", GridWorld("tabular"))
     params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
-    opt_state = rule.init(params)
+    opt_state = optim.init_state(rule, params)
     for i in range(updates):
         rollout = bandit_rollout(agent, params, jax.random.PRNGKey(i))
-        params, opt_state, _ = rule.update(jax.random.PRNGKey(100 + i), agent, params, opt_state, rollout)
+        params, opt_state, _ = optim.update(rule, jax.random.PRNGKey(100 + i), agent, params, opt_state, rollout)
     return float(jax.nn.softmax(agent.apply(params, jnp.zeros((1,), jnp.int32)).logits)[0, 1])

@@ -103,16 +103,23 @@ class LevelSampler:
     """PLR hyperparameters; methods are pure functions of a `BufferState`.
 
     ``min_fill``: replay is allowed once this many levels are stored — an ``int`` is a
-    count, a ``float`` in [0, 1] a fraction of ``capacity``; at least one level always.
-    ``temperature`` is β, ``staleness_coef`` is ρ. Defaults follow the GROOVE paper
-    (capacity 4000, replay 0.5) and PLR's Procgen setting (rank, β = 0.1, ρ = 0.1).
+    count, a ``float`` in [0, 1] a fraction of ``capacity``; at least one level always (a
+    run sets it to its number of lifetimes: `metatrain.CurriculumConfig`).
+    ``temperature`` is β, ``staleness_coef`` is ρ. These defaults are the runs' own (the
+    run's config takes them from here): the GROOVE paper's capacity 4000 and replay 0.5,
+    PLR's rank prioritisation and ρ = 0.1, and β = 1, not PLR's Procgen 0.1. Measured on a
+    cpu-preset run (docs/results.md, "Curriculum defaults"), rank^(−10) puts the replay
+    mass on the top few levels, which are then in flight and excluded, and what is left is
+    so small that the staleness term decides (1/Σp² ≈ 113 of 162 candidates, the top level
+    1.8 %); β = 1 keeps a clear preference for high-regret levels among those not in
+    flight (1/Σp² ≈ 38, the top level 10 %) without concentrating on one (β = 0.3: 37 %).
     """
 
     capacity: int = 4000
     replay_prob: float = 0.5
     min_fill: float | int = 0.0
     prioritisation: str = "rank"
-    temperature: float = 0.1
+    temperature: float = 1.0
     staleness_coef: float = 0.1
     duplicate_check: bool = True
 

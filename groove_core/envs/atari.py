@@ -134,10 +134,11 @@ def train_on_atari(
     """Train a fresh ``agent`` on ``game`` with update ``rule`` for ``num_updates`` updates.
 
     Each update collects ``rollout_len`` steps in each of ``num_envs`` envs with the current
-    policy (actions sampled, jitted), then applies the jitted ``rule.update`` (driven by
-    ``meta_params`` for a learned rule). Rewards are clipped to [-1, 1] for learning; the
-    returns reported are raw game scores. ``env_options`` go to `AtariVecEnv` (tests use
-    them to shorten episodes; the protocol's defaults are meant otherwise).
+    policy (actions sampled, jitted), then applies the rule with the jitted
+    ``rules.optim.update`` (driven by ``meta_params`` for a learned rule). Rewards are
+    clipped to [-1, 1] for learning; the returns reported are raw game scores.
+    ``env_options`` go to `AtariVecEnv` (tests use them to shorten episodes; the
+    protocol's defaults are meant otherwise).
 
     Returns a dict: ``returns`` float32 [N], the score of every episode finished, in order;
     ``curve`` float32 [num_updates], the mean score of the episodes finished during each

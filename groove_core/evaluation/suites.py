@@ -54,7 +54,7 @@ from groove_core.evaluation.level_sets import (  # noqa: F401  (the suite's name
 )
 from groove_core.evaluation.train import Trainer
 from groove_core.rules.a2c import A2C
-from groove_core.rules.optim import HeadOptimizer
+from groove_core.rules.optim import NetworkOptimizer
 
 SUITES = ("gridworld", "minatar", "atari")
 CURVE_POINTS = 20  # points of a learning curve (fewer when the budget has fewer updates)
@@ -176,7 +176,7 @@ def baseline_rule(suite: str) -> A2C:
     """The A2C whose returns normalise a suite's scores."""
     if get_suite(suite).agent == "tabular":
         return A2C()  # the public code's tabular settings: SGD actor 40, critic 4
-    return A2C(opt=HeadOptimizer("adam", policy_lr=DEEP_LR, value_lr=DEEP_LR))
+    return A2C(opt=NetworkOptimizer("adam", policy_lr=DEEP_LR, value_lr=DEEP_LR))
 
 
 # -- environments ------------------------------------------------------------------------

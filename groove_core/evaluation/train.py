@@ -22,6 +22,7 @@ from flax import struct
 
 from groove_core.evaluation.returns import agent_policy, evaluate_returns, random_policy_return
 from groove_core.rollout import collect, reset_envs
+from groove_core.rules import optim
 
 
 @struct.dataclass
@@ -76,7 +77,7 @@ class Trainer:
         points = jnp.zeros(self.num_curve_points, jnp.float32)
         return TrainState(
             agent_params=params,
-            opt_state=self.rule.init(params),
+            opt_state=optim.init_state(self.rule, params),
             env_state=env_state,
             key=key,
             update=jnp.int32(0),
@@ -89,8 +90,8 @@ class Trainer:
         key, k_roll, k_rule = jax.random.split(state.key, 3)
         policy = agent_policy(self.agent, state.agent_params)
         rollout, env_state = collect(k_roll, self.env, policy, state.env_state, level, self.rollout_len)
-        params, opt_state, _ = self.rule.update(
-            k_rule, self.agent, state.agent_params, state.opt_state, rollout, meta_params
+        params, opt_state, _ = optim.update(
+            self.rule, k_rule, self.agent, state.agent_params, state.opt_state, rollout, meta_params
         )
         lifetime = self.lifetime(level)
         active = state.update < lifetime

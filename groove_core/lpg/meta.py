@@ -38,14 +38,14 @@ from flax import struct
 
 from groove_core.rollout import Rollout, collect, gae, reset_envs
 from groove_core.agents.distributions import entropy, log_prob, normalise
-from groove_core.rules.optim import clip_by_global_norm
+from groove_core.rules.optim import ValueCritic, init_state, update
 
 
 @struct.dataclass
 class AgentState:
     params: Any  # agent θ (with its value head, the critic)
     opt_state: Any  # the update rule's optimiser state
-    critic_opt_state: Any  # the critic's optimiser state (value head only)
+    critic_opt_state: Any  # the critic's optimiser state (`critic`: it steps the value network only)
     env_state: Any  # [E, ...] parallel envs, continuing across rollouts
 
 
@@ -76,8 +76,9 @@ def make_meta_optimizer(lr: float = 1e-4, clip: float | None = 1.0) -> optax.Gra
     return adam if clip is None else optax.chain(optax.clip_by_global_norm(clip), adam)
 
 
-def _critic_tx(cfg: MetaConfig) -> optax.GradientTransformation:
-    return optax.sgd(cfg.critic_lr)
+def critic(cfg: MetaConfig) -> ValueCritic:
+    """The meta-objective's critic: SGD on the value network toward λ-return targets."""
+    return ValueCritic(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, lr=cfg.critic_lr, clip=cfg.critic_clip)
 
 
 def _value_head(params):
@@ -95,27 +96,10 @@ def init_agent_state(key, env, agent, rule, level, cfg: MetaConfig) -> AgentStat
     params = agent.init(k_params, dummy)
     return AgentState(
         params=params,
-        opt_state=rule.init(params),
-        critic_opt_state=_critic_tx(cfg).init(_value_head(params)),
+        opt_state=init_state(rule, params),
+        critic_opt_state=init_state(critic(cfg), params),
         env_state=reset_envs(k_env, env, level, cfg.num_envs),
     )
-
-
-def _critic_step(agent, params, critic_opt_state, rollout: Rollout, cfg: MetaConfig):
-    """One SGD step of the value head toward λ-return targets; nothing here carries η."""
-    params = jax.lax.stop_gradient(params)
-    values = agent.apply(params, rollout.obs).value  # [T+1, E]
-    _, targets = gae(rollout.rewards, values, rollout.dones, cfg.gamma, cfg.gae_lambda)
-
-    def _loss(value):
-        v = agent.apply(_with_value_head(params, value), rollout.obs[:-1]).value  # [T, E]
-        return 0.5 * jnp.mean(jnp.square(v - targets))
-
-    value = _value_head(params)
-    loss, grads = jax.value_and_grad(_loss)(value)
-    grads, _ = clip_by_global_norm(grads, cfg.critic_clip)
-    updates, critic_opt_state = _critic_tx(cfg).update(grads, critic_opt_state, value)
-    return optax.apply_updates(value, updates), critic_opt_state, loss
 
 
 def _episodes(rollout: Rollout):
@@ -141,9 +125,12 @@ def lifetime_meta_loss(eta, agent_state: AgentState, level, key, env, agent, rul
         params, opt_state, critic_opt_state, env_state = carry
         k_roll, k_rule = jax.random.split(k)
         rollout, env_state = collect(k_roll, env, _behaviour(params), env_state, level, cfg.rollout_len)
-        new_params, opt_state, rule_metrics = rule.update(k_rule, agent, params, opt_state, rollout, eta)
-        value, critic_opt_state, critic_loss = _critic_step(agent, params, critic_opt_state, rollout, cfg)
-        new_params = _with_value_head(new_params, value)
+        new_params, opt_state, rule_metrics = update(rule, k_rule, agent, params, opt_state, rollout, eta)
+        # The critic steps from the same θ as the rule, with no gradient into it: nothing of it carries η.
+        critic_params, critic_opt_state, critic_metrics = update(
+            critic(cfg), k_rule, agent, jax.lax.stop_gradient(params), critic_opt_state, rollout)
+        critic_loss = critic_metrics["critic_loss"]
+        new_params = _with_value_head(new_params, _value_head(critic_params))
         zero = jnp.zeros((), rollout.rewards.dtype)
         out = {
             "pi_hat_l2": rule_metrics.get("pi_hat_l2", zero),

@@ -24,7 +24,7 @@ from groove_core.agents.distributions import log_prob
 from groove_core.agents.networks import Y_DIM
 from groove_core.lpg.network import LPGInputs, LPGNetwork
 from groove_core.rollout import Rollout
-from groove_core.rules.optim import HeadOptimizer, apply_update
+from groove_core.rules.optim import NetworkOptimizer, one_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,15 +52,12 @@ class LPGRule:
         return LPGNetwork(hidden=self.hidden, cell=self.cell, y_dim=self.y_dim, embed_width=self.embed_width)
 
     @property
-    def opt(self) -> HeadOptimizer:
-        """The shared optimiser step: policy and y networks, each clipped by its own norm;
-        the value network is the meta-objective critic's, never the rule's."""
+    def opt(self) -> NetworkOptimizer:
+        """Policy and y networks, each clipped by its own norm; the value network is the
+        meta-objective critic's (`rules.optim.ValueCritic`), never the rule's."""
         # Adam keeps eps_root > 0 so its sqrt stays differentiable for the meta-gradient.
-        return HeadOptimizer(self.optimizer, policy_lr=self.policy_lr, value_lr=0.0, y_lr=self.y_lr,
-                             max_grad_norm=self.clip, eps_root=1e-8)
-
-    def init(self, agent_params):
-        return self.opt.init(agent_params)
+        return NetworkOptimizer(self.optimizer, policy_lr=self.policy_lr, value_lr=0.0, y_lr=self.y_lr,
+                                max_grad_norm=self.clip, eps_root=1e-8)
 
     def lpg_inputs(self, agent_out, rollout: Rollout) -> LPGInputs:
         """The network's view of a rollout under the agent outputs ``agent_out`` ([T+1, E])."""
@@ -76,19 +73,19 @@ class LPGRule:
         )
 
     def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params):
-        """π̂ and log ŷ from the rollout under the pre-update θ: constants to ∇θ (the
-        loss closes over them), differentiable in η."""
+        """The one minibatch: the rollout with π̂ and log ŷ under the pre-update θ,
+        constants to ∇θ, differentiable in η."""
         inputs = self.lpg_inputs(agent.apply(agent_params, rollout.obs), rollout)
         if not self.meta_grad_through_inputs:
             inputs = jax.lax.stop_gradient(inputs)
         pi_hat, y_hat_logits = self.network.apply(meta_params, inputs, method="logits")
-        return pi_hat, jax.nn.log_softmax(y_hat_logits, axis=-1)  # [T, E], [T, E, n]
+        return one_batch((rollout, pi_hat, jax.nn.log_softmax(y_hat_logits, axis=-1)))  # [T, E], [T, E, n]
 
-    def loss(self, agent_params, agent, rollout: Rollout, context):
+    def loss(self, agent_params, agent, batch):
         """L(θ) = −mean[log π_θ(a|s)·π̂] + α_y mean[KL(y_θ ‖ ŷ)], and the metrics; the
         β2/β3 regularisers ``pi_hat_l2`` = mean π̂², ``y_hat_l2`` = mean ‖ŷ‖² are
         differentiable in η."""
-        pi_hat, log_y_hat = context
+        rollout, pi_hat, log_y_hat = batch
         out = agent.apply(agent_params, rollout.obs[:-1])
         log_y = jax.nn.log_softmax(out.y, axis=-1)
         kl = jnp.mean(jnp.sum(jnp.exp(log_y) * (log_y - log_y_hat), axis=-1))  # KL(y_θ ‖ ŷ)
@@ -103,8 +100,3 @@ class LPGRule:
             "pg_loss": pg,
         }
         return pg + self.alpha_y * kl, metrics
-
-    def update(self, key, agent, agent_params, opt_state, rollout: Rollout, meta_params):
-        """One update of θ from ``rollout``: ``(agent_params, opt_state, metrics)``;
-        differentiable in η (``meta_params``)."""
-        return apply_update(self, key, agent, agent_params, opt_state, rollout, meta_params)

@@ -5,7 +5,7 @@ the batch, an entropy bonus, and the plain mean squared error of the value towar
 λ-returns (no ½, as the public code). Actor and critic are separate networks, each
 clipped by its own global norm. The defaults are the public code's tabular Grid-World
 settings (SGD, actor 40, critic 4, clip 0.5, entropy 0.01, γ 0.99, λ 0.95). For MinAtar's
-MLP agents the paper uses Adam 5e-4: ``A2C(opt=HeadOptimizer("adam", 5e-4, 5e-4))``.
+MLP agents the paper uses Adam 5e-4: ``A2C(opt=NetworkOptimizer("adam", 5e-4, 5e-4))``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from groove_core.agents.distributions import entropy, log_prob, normalise
 from groove_core.rollout import Rollout, gae
-from groove_core.rules.optim import HeadOptimizer, apply_update
+from groove_core.rules.optim import NetworkOptimizer, one_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,15 +29,12 @@ class A2C:
     # its own clip); 1 is the public code's plain MSE.
     value_coef: float = 1.0
     normalise_advantages: bool = True
-    opt: HeadOptimizer = HeadOptimizer()
+    opt: NetworkOptimizer = NetworkOptimizer()
 
-    def init(self, agent_params):
-        return self.opt.init(agent_params)
+    def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params=None):
+        return one_batch(rollout)  # one step on the whole rollout
 
-    def prepare(self, key, agent, agent_params, rollout, meta_params):
-        return None
-
-    def loss(self, agent_params, agent, rollout: Rollout, context=None):
+    def loss(self, agent_params, agent, rollout: Rollout):
         out = agent.apply(agent_params, rollout.obs)  # logits [T+1, E, A], value [T+1, E]
         values = jax.lax.stop_gradient(out.value)
         adv, targets = gae(rollout.rewards, values, rollout.dones, self.gamma, self.gae_lambda)
@@ -49,6 +46,3 @@ class A2C:
         ent = jnp.mean(entropy(logits))
         total = pg_loss + self.value_coef * value_loss - self.entropy_coef * ent
         return total, {"loss": total, "pg_loss": pg_loss, "value_loss": value_loss, "entropy": ent}
-
-    def update(self, key, agent, agent_params, opt_state, rollout: Rollout, meta_params=None):
-        return apply_update(self, key, agent, agent_params, opt_state, rollout, meta_params)

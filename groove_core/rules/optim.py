@@ -1,15 +1,18 @@
-"""The update-rule interface and the optimiser step every rule shares.
+"""The update-rule interface, and the one optimiser step that serves every rule.
 
-An `UpdateRule` is a loss and an optimiser factory, as in disco_rl's update-rule base:
-``prepare`` computes whatever the loss needs from the parameters before the update (for
-LPG, the network's π̂ and ŷ, which must be constants to ∇θ), ``loss`` is differentiated
-in θ, and `apply_update` takes the one optimiser step. A2C, PPO and LPG therefore share
-the head grouping, the clipping and the step.
+As in disco_rl, a rule gives losses and nothing else: `UpdateRule.prepare` turns a rollout
+into the update's minibatches, stacked on a leading axis (one optimiser step each),
+holding everything the loss needs that is a constant to ∇θ (LPG's π̂ and ŷ, which stay
+differentiable in η; PPO's advantages and old log-probabilities; a critic's targets);
+`UpdateRule.loss` is differentiated in θ. `update` takes the steps, the same for A2C, PPO,
+LPG's agent update and the critic of LPG's meta-objective (`ValueCritic`), and
+`init_state` starts their optimiser state; a rule only names its `NetworkOptimizer` (``opt``).
 
 Agents are three separate networks, named by their top-level module: ``policy`` (the
 actor), ``y`` (LPG's bootstrap vector) and ``value`` (a critic); tabular agents are three
 tables of the same names. As in the public code, each network is clipped by *its own*
-global gradient norm and stepped with its own learning rate.
+global gradient norm and stepped with its own learning rate; a rate of 0 leaves a network
+to another rule (LPG's value network is the critic's).
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from typing import Any, Protocol
 import jax
 import jax.numpy as jnp
 import optax
+
+from groove_core.rollout import Rollout, gae
 
 GROUPS = ("policy", "y", "value")
 
@@ -69,13 +74,14 @@ def clip_each_network(grads, max_norm: float | None):
 
 
 @dataclasses.dataclass(frozen=True)
-class HeadOptimizer:
+class NetworkOptimizer:
     """Per network: clip by its own global norm, then SGD or Adam at its own rate.
 
     A network with learning rate 0 is frozen with ``set_to_zero`` (no Adam moments are
-    kept for it), which is how A2C and PPO leave LPG's y network alone and LPG leaves the
-    value network to the meta-objective's critic. ``eps_root`` > 0 keeps Adam's square
-    root differentiable at zero second moments (for a meta-gradient through the step).
+    kept for it), which is how A2C and
+    PPO leave LPG's y network alone and LPG leaves the value network to the critic.
+    ``eps_root`` > 0 keeps Adam's square root differentiable at zero second moments (for a
+    meta-gradient through the step).
     """
 
     optimizer: str = "sgd"  # "sgd" | "adam"
@@ -111,19 +117,72 @@ class HeadOptimizer:
 
 
 class UpdateRule(Protocol):
-    opt: HeadOptimizer
+    """What a rule gives: its optimiser, its minibatches, its loss."""
 
-    def init(self, agent_params) -> Any: ...
+    @property
+    def opt(self) -> NetworkOptimizer: ...
 
-    def prepare(self, key, agent, agent_params, rollout, meta_params) -> Any:
-        """What ``loss`` needs from the parameters before the update (constants to ∇θ)."""
+    def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params) -> Any:
+        """The update's minibatches from ``rollout`` under the pre-update θ, stacked on a
+        leading axis [S, ...]: one optimiser step each, in order. Constants to ∇θ."""
 
-    def loss(self, agent_params, agent, rollout, context) -> tuple[jax.Array, dict]: ...
+    def loss(self, agent_params, agent, batch) -> tuple[jax.Array, dict]:
+        """The loss of one minibatch, differentiated in θ, and its metrics (scalars)."""
 
 
-def apply_update(rule, key, agent, agent_params, opt_state, rollout, meta_params=None):
-    """One update of θ by ``rule`` from ``rollout``: ``(agent_params, opt_state, metrics)``."""
-    context = rule.prepare(key, agent, agent_params, rollout, meta_params)
-    grads, metrics = jax.grad(rule.loss, has_aux=True)(agent_params, agent, rollout, context)
-    agent_params, opt_state, norms = rule.opt.step(grads, opt_state, agent_params)
-    return agent_params, opt_state, {**metrics, **{f"grad_norm_{g}": n for g, n in norms.items()}}
+def init_state(rule: UpdateRule, agent_params):
+    """The optimiser state ``rule``'s update starts from."""
+    return rule.opt.init(agent_params)
+
+
+def update(rule: UpdateRule, key, agent, agent_params, opt_state, rollout: Rollout, meta_params=None):
+    """One update of θ by ``rule`` from ``rollout``: an optimiser step per minibatch of
+    `UpdateRule.prepare`. Returns ``(agent_params, opt_state, metrics)``, the metrics of
+    the last minibatch (the state the update ends in) with each network's gradient norm;
+    differentiable in η (``meta_params``) when the rule's minibatches are."""
+    batches = rule.prepare(key, agent, agent_params, rollout, meta_params)
+    grad_fn = jax.grad(rule.loss, has_aux=True)
+
+    def _step(carry, batch):
+        params, state = carry
+        grads, metrics = grad_fn(params, agent, batch)
+        params, state, norms = rule.opt.step(grads, state, params)
+        return (params, state), {**metrics, **{f"grad_norm_{g}": n for g, n in norms.items()}}
+
+    if jax.tree.leaves(batches)[0].shape[0] == 1:  # one step (A2C, LPG, the critic): no loop
+        (agent_params, opt_state), metrics = _step((agent_params, opt_state), jax.tree.map(lambda x: x[0], batches))
+        return agent_params, opt_state, metrics
+    (agent_params, opt_state), metrics = jax.lax.scan(_step, (agent_params, opt_state), batches)
+    return agent_params, opt_state, jax.tree.map(lambda m: m[-1], metrics)
+
+
+def one_batch(tree):
+    """A whole rollout (and what comes with it) as the only minibatch: a leading axis of 1."""
+    return jax.tree.map(lambda x: jnp.asarray(x)[None], tree)
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueCritic:
+    """The critic of LPG's meta-objective as a rule: one step of the value network toward
+    λ-return targets, ½ MSE (the public code's), under its own optimiser. Nothing of it
+    carries η: the targets come from θ with the gradient stopped, and the caller stops
+    the gradient into θ too (`lpg.meta`)."""
+
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    lr: float = 4.0
+    clip: float | None = 0.5
+
+    @property
+    def opt(self) -> NetworkOptimizer:
+        return NetworkOptimizer("sgd", policy_lr=0.0, value_lr=self.lr, y_lr=0.0, max_grad_norm=self.clip)
+
+    def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params=None):
+        values = agent.apply(jax.lax.stop_gradient(agent_params), rollout.obs).value  # [T+1, E]
+        _, targets = gae(rollout.rewards, values, rollout.dones, self.gamma, self.gae_lambda)
+        return one_batch((rollout.obs[:-1], jax.lax.stop_gradient(targets)))
+
+    def loss(self, agent_params, agent, batch):
+        obs, targets = batch
+        loss = 0.5 * jnp.mean(jnp.square(agent.apply(agent_params, obs).value - targets))
+        return loss, {"critic_loss": loss}

@@ -5,7 +5,7 @@ GAE(γ, λ) advantages and λ-return targets are computed once with the values b
 update, then ``num_epochs`` passes each shuffle the T·E transitions (the rule's ``key``)
 into ``num_minibatches`` minibatches, one optimiser step each. Advantages are normalised
 per minibatch. Each minibatch takes the optimiser step every rule shares
-(`HeadOptimizer.step`: actor and critic each clipped by its own norm).
+(`rules.optim.update`: actor and critic each clipped by its own norm).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from groove_core.rollout import Rollout, gae
 from groove_core.agents.distributions import entropy, log_prob, normalise
-from groove_core.rules.optim import HeadOptimizer
+from groove_core.rules.optim import NetworkOptimizer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,10 +34,24 @@ class PPO:
     # actor/critic 10/1 (on a ¼ MSE then, so 0.25 on the plain MSE now), 500 updates
     # reached about A2C's 2500-update returns on all five handcrafted levels; with A2C's
     # 40/4, Long Dense stalled at 22 (A2C 40, optimum 43).
-    opt: HeadOptimizer = HeadOptimizer(policy_lr=10.0, value_lr=0.25)
+    opt: NetworkOptimizer = NetworkOptimizer(policy_lr=10.0, value_lr=0.25)
 
-    def init(self, agent_params):
-        return self.opt.init(agent_params)
+    def prepare(self, key, agent, agent_params, rollout: Rollout, meta_params=None):
+        """``num_epochs`` shuffles of the T·E transitions into ``num_minibatches``
+        minibatches each, stacked [epochs · minibatches, N, ...] in the order they are
+        stepped; advantages and λ-return targets from the values before the update."""
+        del meta_params  # nothing is meta-learned
+        num_steps, num_envs = rollout.actions.shape
+        n = num_steps * num_envs
+        if n % self.num_minibatches:
+            raise ValueError(f"{n} transitions do not split into {self.num_minibatches} minibatches")
+        values = agent.apply(agent_params, rollout.obs).value  # [T+1, E]
+        adv, targets = gae(rollout.rewards, values, rollout.dones, self.gamma, self.gae_lambda)
+        flat = lambda x: x.reshape((n,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T·E, ...]
+        data = tuple(map(flat, (rollout.obs[:-1], rollout.actions, rollout.log_probs, adv, targets)))
+        orders = jax.vmap(lambda k: jax.random.permutation(k, n))(jax.random.split(key, self.num_epochs))
+        shape = (self.num_epochs * self.num_minibatches, n // self.num_minibatches)
+        return jax.tree.map(lambda x: x[orders.reshape(-1)].reshape(shape + x.shape[1:]), data)
 
     def loss(self, agent_params, agent, batch):
         obs, actions, old_log_probs, adv, targets = batch  # each [N, ...]
@@ -53,33 +67,3 @@ class PPO:
         total = pg_loss + self.value_coef * value_loss - self.entropy_coef * ent
         clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > self.clip_eps).astype(jnp.float32))
         return total, {"loss": total, "pg_loss": pg_loss, "value_loss": value_loss, "entropy": ent, "clip_frac": clip_frac}
-
-    def update(self, key, agent, agent_params, opt_state, rollout: Rollout, meta_params=None):
-        del meta_params  # nothing is meta-learned
-        num_steps, num_envs = rollout.actions.shape
-        n = num_steps * num_envs
-        if n % self.num_minibatches:
-            raise ValueError(f"{n} transitions do not split into {self.num_minibatches} minibatches")
-        values = agent.apply(agent_params, rollout.obs).value  # [T+1, E]
-        adv, targets = gae(rollout.rewards, values, rollout.dones, self.gamma, self.gae_lambda)
-        flat = lambda x: x.reshape((n,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T·E, ...]
-        data = tuple(map(flat, (rollout.obs[:-1], rollout.actions, rollout.log_probs, adv, targets)))
-        grad_fn = jax.grad(self.loss, has_aux=True)
-
-        def _minibatch_step(carry, batch):
-            params, opt_state = carry
-            grads, metrics = grad_fn(params, agent, batch)
-            params, opt_state, _ = self.opt.step(grads, opt_state, params)
-            return (params, opt_state), metrics
-
-        def _update_epoch(carry, k):
-            order = jax.random.permutation(k, n)
-            shape = (self.num_minibatches, n // self.num_minibatches)
-            batches = jax.tree.map(lambda x: x[order].reshape(shape + x.shape[1:]), data)
-            return jax.lax.scan(_minibatch_step, carry, batches)
-
-        (agent_params, opt_state), metrics = jax.lax.scan(
-            _update_epoch, (agent_params, opt_state), jax.random.split(key, self.num_epochs)
-        )
-        # Report the last minibatch's losses: the state the update ends in.
-        return agent_params, opt_state, jax.tree.map(lambda m: m[-1, -1], metrics)

@@ -16,7 +16,8 @@ from groove_core.agents.networks import AgentOutput, NatureCNNAgent
 from groove_core.envs.atari import FRAMESKIP, MAX_EPISODE_FRAMES, STICKY_ACTION_PROB, AtariVecEnv, train_on_atari
 from groove_core.envs.atari_scores import ale_id, atari57_games, human_normalized, reference_scores
 from groove_core.rules.a2c import A2C
-from groove_core.rules.optim import HeadOptimizer
+from groove_core.rules import optim
+from groove_core.rules.optim import NetworkOptimizer
 
 
 def _run(env: AtariVecEnv, actions):
@@ -125,12 +126,16 @@ class _UniformAgent(nn.Module):
 
 
 class _ProbeRule:
-    """A stand-in update rule that leaves the agent alone and reports what it was given."""
+    """A stand-in update rule that leaves the agent alone (every network's rate 0) and
+    reports what it was given."""
 
-    def init(self, agent_params):
-        return ()
+    opt = NetworkOptimizer(policy_lr=0.0, value_lr=0.0, y_lr=0.0)
 
-    def update(self, key, agent, agent_params, opt_state, rollout, meta_params=None):
+    def prepare(self, key, agent, agent_params, rollout, meta_params=None):
+        return optim.one_batch((rollout, meta_params))
+
+    def loss(self, agent_params, agent, batch):
+        rollout, meta_params = batch
         metrics = {
             "obs_shape": jnp.array(rollout.obs.shape),
             "obs_is_uint8": jnp.array(rollout.obs.dtype == jnp.uint8),
@@ -140,7 +145,7 @@ class _ProbeRule:
             "log_probs": rollout.log_probs,
             "meta_params": meta_params,
         }
-        return agent_params, opt_state, metrics
+        return jnp.zeros(()), metrics
 
 
 def test_training_loop_builds_rollouts_with_clipped_rewards():
@@ -162,7 +167,7 @@ def test_training_loop_builds_rollouts_with_clipped_rewards():
 
 def test_end_to_end_a2c_with_nature_cnn():
     agent = NatureCNNAgent(num_actions=4)
-    rule = A2C(opt=HeadOptimizer("adam", 5e-4, 5e-4))
+    rule = A2C(opt=NetworkOptimizer("adam", 5e-4, 5e-4))
     result = train_on_atari(
         "breakout", agent, rule, num_updates=4, num_envs=2, rollout_len=8, seed=1,
         env_options={"max_episode_frames": 64},  # 16-step episodes, so some finish

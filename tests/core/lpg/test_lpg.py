@@ -11,6 +11,7 @@ from groove_core.envs.gridworld import MAX_CELLS, MAX_OBJECTS, GridWorld, Level
 from groove_core.lpg.network import LPGInputs, LPGNetwork, init_lpg
 from groove_core.lpg.rule import LPGRule
 from groove_core.rollout import collect, reset_envs
+from groove_core.rules import optim
 
 T, B, N = 7, 3, 8
 
@@ -158,7 +159,8 @@ def rule_setup():
         jax.random.PRNGKey(3), env, lambda o: agent.apply(params, o).logits, env_state, level, 6
     )
     eta = init_lpg(jax.random.PRNGKey(4), rule)
-    update = jax.jit(lambda eta: rule.update(jax.random.PRNGKey(5), agent, params, rule.init(params), rollout, eta))
+    start = optim.init_state(rule, params)
+    update = jax.jit(lambda eta: optim.update(rule, jax.random.PRNGKey(5), agent, params, start, rollout, eta))
     return agent, rule, params, rollout, eta, update
 
 
@@ -230,7 +232,8 @@ def test_rule_update_is_differentiable_in_eta(rule_setup):
     agent, rule, params, rollout, eta, _ = rule_setup
 
     def moved(eta):
-        new, _, _ = rule.update(jax.random.PRNGKey(5), agent, params, rule.init(params), rollout, eta)
+        start = optim.init_state(rule, params)
+        new, _, _ = optim.update(rule, jax.random.PRNGKey(5), agent, params, start, rollout, eta)
         return jnp.sum(new["params"]["policy"] * params["params"]["policy"])
 
     g = jax.jit(jax.grad(moved))(eta)
@@ -256,4 +259,4 @@ def test_unknown_cell_and_optimizer_are_rejected():
     with pytest.raises(ValueError, match="cell"):
         init_lpg(jax.random.PRNGKey(0), LPGNetwork(hidden=4, cell="rnn"))
     with pytest.raises(ValueError, match="optimizer"):
-        LPGRule(optimizer="rmsprop").init({"params": {"policy": jnp.zeros(2)}})
+        optim.init_state(LPGRule(optimizer="rmsprop"), {"params": {"policy": jnp.zeros(2)}})

@@ -19,12 +19,14 @@ from groove_core.evaluation.returns import agent_policy
 from groove_core.evaluation.train import make_train, make_train_batch
 from groove_core.rollout import collect, reset_envs
 from groove_core.rules.a2c import A2C
-from groove_core.rules.optim import HeadOptimizer, param_groups
+from groove_core.rules.optim import NetworkOptimizer, param_groups
+from groove_core.rules import optim
 
 from bandit import bandit_return
 from tiny_levels import corner_level
 
 TAB = GridWorld("tabular")
+start = optim.init_state  # a rule's optimiser state at the start of a lifetime
 FEAT = GridWorld("features")
 
 
@@ -60,8 +62,8 @@ def test_param_groups_name_the_heads():
 def test_update_keeps_shapes_and_is_finite(tabular_setup):
     agent, _, params, rollout = tabular_setup
     rule = A2C()
-    new, opt_state, metrics = jax.jit(lambda p, o, r: rule.update(jax.random.PRNGKey(0), agent, p, o, r))(
-        params, rule.init(params), rollout
+    new, opt_state, metrics = jax.jit(lambda p, o, r: optim.update(rule, jax.random.PRNGKey(0), agent, p, o, r))(
+        params, optim.init_state(rule, params), rollout
     )
     assert jax.tree.structure(new) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)):
@@ -80,8 +82,8 @@ def test_networks_step_by_their_own_rates_after_their_own_clipping(tabular_setup
     norms = {h: float(optax.tree.norm(grads["params"][h])) for h in ("policy", "value")}
     assert norms["policy"] > 0 and norms["value"] > 0
     for max_norm in (None, min(norms.values()) / 3, 1e9):
-        rule = A2C(opt=HeadOptimizer(policy_lr=40.0, value_lr=4.0, max_grad_norm=max_norm))
-        new, _, metrics = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
+        rule = A2C(opt=NetworkOptimizer(policy_lr=40.0, value_lr=4.0, max_grad_norm=max_norm))
+        new, _, metrics = optim.update(rule, jax.random.PRNGKey(0), agent, params, start(rule, params), rollout)
         for head, lr in (("policy", 40.0), ("value", 4.0)):
             # Each network clipped by its own norm, not by the norm of all together.
             scale = 1.0 if max_norm is None else min(1.0, max_norm / norms[head])
@@ -102,8 +104,8 @@ def test_critic_loss_is_the_plain_mse_to_the_lambda_returns(tabular_setup):
 
 def test_a2c_update_raises_the_return_of_a_bandit():
     """Fails if the update's sign is flipped: the paying arm's probability must rise from 0.2."""
-    assert bandit_return(A2C(opt=HeadOptimizer(policy_lr=1.0, value_lr=1.0))) > 0.8
-    assert bandit_return(A2C(opt=HeadOptimizer(policy_lr=-1.0, value_lr=1.0))) < 0.1  # the check can fail
+    assert bandit_return(A2C(opt=NetworkOptimizer(policy_lr=1.0, value_lr=1.0))) > 0.8
+    assert bandit_return(A2C(opt=NetworkOptimizer(policy_lr=-1.0, value_lr=1.0))) < 0.1  # the check can fail
 
 
 def test_policy_gradient_raises_the_probability_of_advantageous_actions(tabular_setup):
@@ -113,7 +115,7 @@ def test_policy_gradient_raises_the_probability_of_advantageous_actions(tabular_
     from groove_core.rollout import gae
 
     adv, _ = gae(rollout.rewards, out.value, rollout.dones, rule.gamma, rule.gae_lambda)
-    new, _, _ = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
+    new, _, _ = optim.update(rule, jax.random.PRNGKey(0), agent, params, start(rule, params), rollout)
     logp = lambda p: jnp.take_along_axis(  # noqa: E731
         jax.nn.log_softmax(agent.apply(p, rollout.obs[:-1]).logits), rollout.actions[..., None], -1
     )[..., 0]
@@ -127,8 +129,8 @@ def test_mlp_agent_with_adam_updates_its_actor_and_critic_networks():
     level = handcrafted_level("sparse")
     params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,) + FEAT.observation_shape))
     rollout = rollout_for(FEAT, agent, params, level, jax.random.PRNGKey(1))
-    rule = A2C(opt=HeadOptimizer("adam", policy_lr=5e-4, value_lr=5e-4))
-    new, _, metrics = rule.update(jax.random.PRNGKey(0), agent, params, rule.init(params), rollout)
+    rule = A2C(opt=NetworkOptimizer("adam", policy_lr=5e-4, value_lr=5e-4))
+    new, _, metrics = optim.update(rule, jax.random.PRNGKey(0), agent, params, start(rule, params), rollout)
     assert all(bool(jnp.isfinite(m)) for m in metrics.values())
     for name in ("policy", "value"):
         for layer in ("Dense_0", "head"):
@@ -139,7 +141,7 @@ def test_mlp_agent_with_adam_updates_its_actor_and_critic_networks():
 
 def test_unknown_optimizer_is_refused():
     with pytest.raises(ValueError, match="unknown optimizer"):
-        HeadOptimizer("rmsprop")
+        NetworkOptimizer("rmsprop")
 
 
 def test_a2c_learns_a_small_level_quickly():

@@ -16,8 +16,9 @@ from groove_core.evaluation.returns import agent_policy
 from groove_core.evaluation.train import make_train, make_train_batch
 from groove_core.rollout import collect, reset_envs
 from groove_core.rules.a2c import A2C
-from groove_core.rules.optim import HeadOptimizer
+from groove_core.rules.optim import NetworkOptimizer
 from groove_core.rules.ppo import PPO
+from groove_core.rules import optim
 
 from tiny_levels import corner_level
 
@@ -36,7 +37,7 @@ def setup():
 
 
 def _update(rule, params, rollout, key):
-    return jax.jit(lambda k, p, r: rule.update(k, AGENT, p, rule.init(p), r))(key, params, rollout)
+    return jax.jit(lambda k, p, r: optim.update(rule, k, AGENT, p, optim.init_state(rule, p), r))(key, params, rollout)
 
 
 def test_update_keeps_shapes_and_is_finite(setup):
@@ -45,7 +46,9 @@ def test_update_keeps_shapes_and_is_finite(setup):
     assert jax.tree.structure(new) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)):
         assert a.shape == b.shape and bool(jnp.all(jnp.isfinite(a)))
-    assert set(metrics) == {"loss", "pg_loss", "value_loss", "entropy", "clip_frac"}
+    # The loss's figures, and each network's gradient norm from the one optimiser step.
+    assert set(metrics) == {"loss", "pg_loss", "value_loss", "entropy", "clip_frac",
+                            "grad_norm_policy", "grad_norm_y", "grad_norm_value"}
     assert all(m.shape == () and bool(jnp.isfinite(m)) for m in metrics.values())
     assert not np.allclose(new["params"]["policy"], params["params"]["policy"])
     np.testing.assert_array_equal(new["params"]["y"], params["params"]["y"])
@@ -65,7 +68,7 @@ def test_one_epoch_one_minibatch_is_a2c(setup):
     # At the behaviour policy the ratio is 1, so the clipped surrogate's gradient is the
     # policy gradient: one full-batch step of PPO is one A2C step.
     params, rollout = setup
-    opt = HeadOptimizer(policy_lr=40.0, value_lr=4.0)
+    opt = NetworkOptimizer(policy_lr=40.0, value_lr=4.0)
     ppo, _, _ = _update(PPO(num_epochs=1, num_minibatches=1, opt=opt), params, rollout, jax.random.PRNGKey(0))
     a2c, _, _ = _update(A2C(opt=opt), params, rollout, jax.random.PRNGKey(0))
     for x, y in zip(jax.tree.leaves(ppo), jax.tree.leaves(a2c)):
@@ -75,7 +78,7 @@ def test_one_epoch_one_minibatch_is_a2c(setup):
 def test_indivisible_minibatches_are_refused(setup):
     params, rollout = setup  # 6 × 8 = 48 transitions
     with pytest.raises(ValueError, match="minibatches"):
-        PPO(num_minibatches=5).update(jax.random.PRNGKey(0), AGENT, params, PPO().init(params), rollout)
+        _update(PPO(num_minibatches=5), params, rollout, jax.random.PRNGKey(0))
 
 
 def test_ppo_learns_a_small_level():
@@ -101,5 +104,5 @@ def test_ppo_update_raises_the_return_of_a_bandit():
     """Fails if the update's sign is flipped (the same bandit as A2C's test)."""
     from bandit import bandit_return
 
-    assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=0.3, value_lr=0.3))) > 0.8
-    assert bandit_return(PPO(opt=HeadOptimizer(policy_lr=-0.3, value_lr=0.3))) < 0.1
+    assert bandit_return(PPO(opt=NetworkOptimizer(policy_lr=0.3, value_lr=0.3))) > 0.8
+    assert bandit_return(PPO(opt=NetworkOptimizer(policy_lr=-0.3, value_lr=0.3))) < 0.1
