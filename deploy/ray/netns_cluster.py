@@ -1,6 +1,6 @@
 """A Ray cluster of separate hosts on one Linux machine: network namespaces on a bridge.
 
-    sudo python deploy/ray/netns_cluster.py [--name grv] [--workers 2] [--gpus 8] up
+    sudo python deploy/ray/netns_cluster.py [--name grv] [--workers 2] [--gpus 8] [--tracking] up
     sudo python deploy/ray/netns_cluster.py exec HOST -- CMD ...   # e.g. exec client -- ray status
     sudo python deploy/ray/netns_cluster.py cut HOST | mend HOST | slow HOST DELAY_MS RATE
     sudo python deploy/ray/netns_cluster.py [--name grv] down
@@ -14,6 +14,8 @@ namespaces. Roles, in address order:
 
     head     ray start --head, no GPUs, token auth, dashboard and job API on its own address
     w1, w2   ray start --address HEAD:6379 --num-gpus 8, each with its own --temp-dir
+    mlflow   (with --tracking) PostgreSQL, and an MLflow tracking server on it that serves
+             the artifacts, as deploy/mlflow configures them (no Ray node)
     client   no Ray node: ray job submit / ray job logs / ray status from here
 
 The GPUs are declared, not present: learners ask for ``num_gpus`` as on the real cluster,
@@ -39,6 +41,8 @@ from pathlib import Path
 
 SUBNET = "10.213.7"  # /24, private, owned by this script on this machine only
 HEAD_PORT, DASHBOARD_PORT = 6379, 8265
+PG_PORT, MLFLOW_PORT = 5432, 5000
+PG_USER = "postgres"  # the OS user PostgreSQL runs as (it refuses to run as root)
 BIN = Path(sys.executable).parent
 
 
@@ -52,11 +56,11 @@ class NetnsCluster:
     Ray temp dirs and their logs."""
 
     def __init__(self, name: str = "grv", workers: int = 2, gpus: int = 8, cpus: int = 1,
-                 root: Path | None = None, env: dict | None = None):
+                 root: Path | None = None, env: dict | None = None, tracking: bool = False):
         if not name.isalnum() or len(name) > 6:
             raise ValueError("name: up to 6 letters or digits (interface names are short)")
         self.name, self.gpus, self.cpus = name, gpus, cpus
-        self.hosts = ["head", *(f"w{i + 1}" for i in range(workers)), "client"]
+        self.hosts = ["head", *(f"w{i + 1}" for i in range(workers)), *(["mlflow"] if tracking else []), "client"]
         self.root = Path(root or f"/tmp/{name}-cluster")
         self.token = self.root / "token"
         self.extra_env = dict(env or {})
@@ -167,6 +171,69 @@ class NetnsCluster:
             f"--node-ip-address={self.address(host)}", f"--num-gpus={self.gpus}", f"--num-cpus={self.cpus}",
             f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats"])
 
+    # -- the tracking host ------------------------------------------------------------------
+
+    @staticmethod
+    def postgres_bin() -> Path | None:
+        """The directory of PostgreSQL's server programs (Debian's package), if installed."""
+        found = sorted(Path("/usr/lib/postgresql").glob("*/bin/postgres"))
+        return found[-1].parent if found else None
+
+    @property
+    def tracking_uri(self) -> str:
+        return f"http://{self.address('mlflow')}:{MLFLOW_PORT}"
+
+    def start_tracking(self, timeout: float = 180) -> str:
+        """PostgreSQL on host ``mlflow`` (its data under ``root``, password authentication
+        for the test range), then ``mlflow server`` on it with served artifacts; returns
+        the tracking URI once the server answers from the client host."""
+        import pwd
+
+        pg, addr = self.postgres_bin(), self.address("mlflow")
+        if pg is None:
+            raise RuntimeError("PostgreSQL's server is not installed (Debian: apt-get install postgresql)")
+        data, sock, pwfile = self.root / "pgdata", self.root / "pgsock", self.root / "pgpass"
+        owner = pwd.getpwnam(PG_USER)
+        if not data.exists():
+            pwfile.write_text(secrets.token_hex(16))
+            self.root.chmod(0o755)  # PostgreSQL's user must reach its files under root (the token stays 0600)
+            for p in (data, sock):
+                p.mkdir()
+                os.chown(p, owner.pw_uid, owner.pw_gid)
+            os.chown(pwfile, owner.pw_uid, owner.pw_gid)
+            pwfile.chmod(0o600)
+            _run("runuser", "-u", PG_USER, "--", str(pg / "initdb"), "-D", str(data), "-U", "mlflow",
+                 f"--pwfile={pwfile}", "--auth-local=trust", "--auth-host=scram-sha-256")
+            with open(data / "pg_hba.conf", "a") as f:
+                f.write(f"host all all {SUBNET}.0/24 scram-sha-256\n")
+        self.procs["postgres"] = self.popen("mlflow", [
+            "runuser", "-u", PG_USER, "--", str(pg / "postgres"), "-D", str(data), "-p", str(PG_PORT),
+            "-c", f"listen_addresses={addr}", "-c", f"unix_socket_directories={sock}"], log="postgres")
+        password = pwfile.read_text().strip()
+        pg_env = dict(self.env(), PGPASSWORD=password)
+        deadline = time.time() + timeout
+        while self.exec("mlflow", [str(pg / "pg_isready"), "-h", addr, "-p", str(PG_PORT)]).returncode:
+            if time.time() > deadline:
+                raise TimeoutError(f"PostgreSQL did not start; see {self.root / 'postgres.log'}")
+            time.sleep(1)
+        exists = self.exec("mlflow", ["psql", "-h", addr, "-p", str(PG_PORT), "-U", "mlflow", "-d", "postgres", "-tAc",
+                                      "SELECT 1 FROM pg_database WHERE datname = 'mlflow'"], env=pg_env)
+        if exists.stdout.strip() != "1":
+            made = self.exec("mlflow", ["psql", "-h", addr, "-p", str(PG_PORT), "-U", "mlflow", "-d", "postgres",
+                                        "-c", "CREATE DATABASE mlflow"], env=pg_env)
+            if made.returncode:
+                raise RuntimeError(f"could not create the mlflow database: {made.stderr.strip()}")
+        self.procs["mlflow"] = self.popen("mlflow", [
+            str(BIN / "mlflow"), "server", "--host", addr, "--port", str(MLFLOW_PORT), "--workers", "1",
+            "--backend-store-uri", f"postgresql://mlflow:{password}@{addr}:{PG_PORT}/mlflow",
+            "--serve-artifacts", "--artifacts-destination", str(self.root / "mlartifacts")], log="mlflow")
+        probe = f"import urllib.request; urllib.request.urlopen('{self.tracking_uri}/health', timeout=5).read()"
+        while self.exec("client", [sys.executable, "-c", probe], timeout=30).returncode:
+            if time.time() > deadline or self.procs["mlflow"].poll() is not None:
+                raise TimeoutError(f"the MLflow server did not answer; see {self.root / 'mlflow.log'}")
+            time.sleep(2)
+        return self.tracking_uri
+
     @property
     def workers(self) -> list[str]:
         return [h for h in self.hosts if h.startswith("w")]
@@ -218,18 +285,20 @@ class NetnsCluster:
                 pass
 
     def down(self) -> None:
-        """Kill what runs in the namespaces, then remove them (their links go with them)."""
-        for host in self.hosts:
+        """Kill what runs in the namespaces, then remove them (their links go with them).
+        The tracking host's namespace goes too, whether or not this object made it."""
+        hosts = [*self.hosts, *(["mlflow"] if "mlflow" not in self.hosts else [])]
+        for host in hosts:
             self.kill_host(host, signal.SIGTERM)
         time.sleep(1)
-        for host in self.hosts:
+        for host in hosts:
             self.kill_host(host)
         for p in self.procs.values():
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 pass
-        for ns in [self.ns(h) for h in self.hosts] + [self._switch()]:
+        for ns in [self.ns(h) for h in hosts] + [self._switch()]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
@@ -238,17 +307,20 @@ def main(argv=None) -> int:
     p.add_argument("--name", default="grv")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--gpus", type=int, default=8)
+    p.add_argument("--tracking", action="store_true", help="also a host 'mlflow': PostgreSQL and an MLflow server")
     p.add_argument("action", choices=("up", "down", "exec", "cut", "mend", "slow", "status"))
     p.add_argument("rest", nargs=argparse.REMAINDER, help="HOST [-- CMD ...] | HOST DELAY_MS [RATE]")
     args = p.parse_args(argv)
-    c = NetnsCluster(args.name, args.workers, args.gpus)
+    c = NetnsCluster(args.name, args.workers, args.gpus, tracking=args.tracking)
     if args.action == "up":
         why = NetnsCluster.available()
         if why:
             print(f"netns_cluster: {why}", file=sys.stderr)
             return 1
-        print(json.dumps({"up": c.up(), "head": c.head_address, "dashboard": c.dashboard_url,
-                          "token": str(c.token)}))
+        up = {"up": c.up(), "head": c.head_address, "dashboard": c.dashboard_url, "token": str(c.token)}
+        if args.tracking:
+            up["tracking_uri"] = c.start_tracking()
+        print(json.dumps(up))
     elif args.action == "down":
         c.down()
     elif args.action == "status":

@@ -3,6 +3,9 @@ its parser with ``add_parser(subparsers)`` and runs through ``args.run(args)``.
 
 Every error a user can cause ends here as one line on stderr and a non-zero exit code
 (2 for usage and configuration, 1 for runtime failures), never a traceback.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ spread over layouts is reported; ``--seed S`` picks one layout. N agent seeds
 level's lifetime, 2500 for the handcrafted levels). Prints one JSON object: per layout
 every seed's final return next to the level's DP optimum and the uniform-random
 policy's return, and their mean and spread.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

@@ -2,6 +2,9 @@
 console (warnings, progress bars, a clean stop on Ctrl-C).
 
 No command module imports another; what two of them need lives here (`tests/test_layout.py`).
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations
@@ -47,6 +50,28 @@ def run_directory(ref: str, tracking_uri: str | None, flag: str) -> Path:
 
 def looks_like_run_id(ref: str) -> bool:
     return len(ref) == 32 and all(c in "0123456789abcdef" for c in ref)
+
+
+def run_tags(items, run_name: str | None, description: str | None) -> dict[str, str]:
+    """The tags that ``--tag KEY=VALUE`` (``items``), ``--run-name`` and ``--description``
+    put on a run (on a resumed run too); UsageError, before anything starts, for a
+    malformed or reserved one."""
+    tags = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"--tag {item!r}: expected KEY=VALUE")
+        if key.startswith(("mlflow.", "groove.")):
+            raise UsageError(f"--tag {key}: keys under mlflow. and groove. are set by groove itself")
+        tags[key] = value
+    if run_name is not None:
+        if not run_name.strip():
+            raise UsageError("--run-name: empty")
+        tags["mlflow.runName"] = run_name
+    if description is not None:
+        tags["mlflow.note.content"] = description
+    return tags
 
 
 def validated_steps(validation, levels: int | None = None, seeds: int | None = None):

@@ -17,6 +17,9 @@ others' (the paper's "39 of 57 games"). When two methods have two or more runs e
 comparison that matters between arms follows: whole runs resampled (`run_stats`), the
 difference's interval, the exact permutation test and Welch's t over per-run IQMs.
 Writes a PNG per suite (aggregate intervals above, per-task bars below).
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

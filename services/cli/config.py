@@ -6,6 +6,9 @@ would get.
 The value is what `groove train` with the same ``--preset``/``--config``/``-o`` would
 run (validated the same way: a bad key is the same one-line error); the default is the
 code's own, before any preset. A ``*`` marks the keys whose value differs from it.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

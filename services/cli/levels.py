@@ -1,6 +1,6 @@
 """`groove levels`: look at Grid-World levels.
 
-    groove levels show NAME --png FILE [--seed S]   draw a level as PNG
+    groove levels show NAME --png FILE [--seed S]   draw a level as PNG (and SVG beside it)
     groove levels show NAME --json FILE [--seed S]  write the level's layout as JSON
     groove levels optimal NAME [--seed S]           its exact optimal return, one JSON line
 
@@ -8,6 +8,9 @@ NAME is a handcrafted level (dense, sparse, long, longer, long_dense), ``random`
 ``random:SEED``. For a handcrafted level the seed places its start and objects; for
 ``random`` it draws the level. Each command prints one JSON line naming the level and
 the seed that made it, so its output can be joined with other runs'.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

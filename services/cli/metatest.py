@@ -18,6 +18,9 @@ Prints a table per suite; ``--json FILE`` writes the result (``--suite all``: an
 mapping each suite to its result); the plots go to ``<groove home>/metatest/<run>/`` and,
 with the result, to an MLflow run: a child of the training run when the checkpoint
 names one, else a run of its own in experiment ``groove-metatest``.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ A run whose store was away when it ended keeps its unsent metric values, artifac
 final status in its checkpoint directory (`services.tracking.spool`). This sends them, sets the
 status the run ended with, and empties the spool. It is idempotent: rows the store
 already holds are not sent again, and a second call finds nothing to send.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ when they cannot be), and only then does JAX start.
 On start it prints the MLflow run id and the checkpoint directory. Ctrl-C (or SIGTERM,
 as `ray job stop` sends) finishes the meta-step in flight, writes a checkpoint and exits 130; ``--resume RUN_ID`` (or the
 directory) continues exactly from the last intact checkpoint, into the same MLflow run.
+
+Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
+that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
 """
 
 from __future__ import annotations
@@ -24,8 +27,8 @@ import time
 import warnings
 from pathlib import Path
 
-from services.cli.common import (MetaTrainProgress, install_stop_signals, register_run, run_directory, show_warning,
-                                 validated_steps)
+from services.cli.common import (MetaTrainProgress, install_stop_signals, register_run, run_directory, run_tags,
+                                 show_warning, validated_steps)
 from services.config.presets import DEFAULT_PRESET, PRESETS
 from services.runtime import disk, paths
 from services.runtime.cluster import connect_ray
@@ -74,27 +77,6 @@ def _flags(args) -> dict:
         "checkpoint_every": args.checkpoint_every,
         "experiment": args.experiment,
     }
-
-
-def run_tags(args) -> dict[str, str]:
-    """The tags that ``--tag``, ``--run-name`` and ``--description`` put on the run (on a
-    resumed run too); UsageError, before anything starts, for a malformed or reserved one."""
-    tags = {}
-    for item in args.tags:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise UsageError(f"--tag {item!r}: expected KEY=VALUE")
-        if key.startswith(("mlflow.", "groove.")):
-            raise UsageError(f"--tag {key}: keys under mlflow. and groove. are set by groove itself")
-        tags[key] = value
-    if args.run_name is not None:
-        if not args.run_name.strip():
-            raise UsageError("--run-name: empty")
-        tags["mlflow.runName"] = args.run_name
-    if args.description is not None:
-        tags["mlflow.note.content"] = args.description
-    return tags
 
 
 class _Plan:
@@ -184,7 +166,7 @@ def run(args) -> int:
     # will want (set before anything initialises a JAX backend).
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     plan = _plan(args)  # UsageError (2) or a missing checkpoint (1): nothing started yet
-    plan.tags = run_tags(args)
+    plan.tags = run_tags(args.tags, args.run_name, args.description)
     job = plan.job
     from services import tracking
     from services.config import job as config

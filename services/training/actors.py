@@ -25,6 +25,8 @@ import time
 
 import jax
 import numpy as np
+import ray
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from groove_core import lifetimes as lt
 from groove_core import records
@@ -32,15 +34,15 @@ from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.phases import merge_ended
 from services.runtime.cluster import actor_env
+from services.runtime.devices import device_names
 from services.training import placement
+from services.training import scorers as sc
 
 
 class LearnerWorker:
     """One learner: rows ``offset … offset+size−1`` of a run of ``cfg.num_lifetimes``."""
 
     def __init__(self, cfg: MetaTrainConfig, offset: int, size: int, shard: bool = True):
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
         self.cfg, self.offset, self.size = cfg, offset, size
         self.phase = trainer_for(cfg).learner
         # A learner that sees several devices (an actor given several GPUs, or CPU devices
@@ -68,13 +70,9 @@ class LearnerWorker:
 
     def node(self) -> str:
         """The id of the Ray node this learner runs on."""
-        import ray
-
         return ray.get_runtime_context().get_node_id()
 
     def devices(self) -> list[str]:
-        from services.runtime.devices import device_names
-
         return device_names()
 
     def inject_fault(self, kind: str) -> None:
@@ -86,8 +84,6 @@ class LearnerWorker:
 
     def accelerators(self) -> dict:
         """The GPUs Ray assigned this learner and what it made visible to JAX."""
-        import ray
-
         return {"gpu_ids": [str(g) for g in ray.get_gpu_ids()], "cuda_visible": os.environ.get("CUDA_VISIBLE_DEVICES")}
 
     def _put_rows(self, tree):
@@ -162,8 +158,6 @@ class LevelBufferWorker:
     """
 
     def __init__(self, cfg: MetaTrainConfig, scorers: list | None = None, scorer_cpus: float = 1.0):
-        from services.training import scorers as sc
-
         self.trainer = trainer_for(cfg)
         self.curriculum = self.trainer.curriculum
         pool = sc.RayPool(cfg, scorers, scorer_cpus) if scorers else sc.LocalPool(cfg)
@@ -199,8 +193,6 @@ class LevelBufferWorker:
 
     def _flush_later(self) -> None:
         try:
-            import ray
-
             ray.get_runtime_context().current_actor.flush.remote()  # queued behind this call
         except Exception:  # not an actor (in-process use): now
             self.flush()
@@ -253,9 +245,8 @@ def learner_actor(use_gpu: bool, cpus: float):
     """`LearnerWorker` as a Ray actor with ``cpus`` CPUs (fractional, so more learners than
     cores can share a small machine) and, on GPU clusters, one GPU each. The CPU share is
     the same either way: it is what lets the buffer and scorers fit beside the learners.
-    Spread over the nodes, never pinned (`services.training.placement`)."""
-    import ray
-
+    Spread over the nodes, never pinned (`services.training.placement`), except where a
+    rejoin moves a replacement onto a node that came back (`faults.Workers.rejoin`)."""
     opts = {"num_gpus": 1, "num_cpus": cpus} if use_gpu else {"num_cpus": cpus}
     return ray.remote(**opts, max_restarts=0, scheduling_strategy=placement.SPREAD,
                       runtime_env={"env_vars": actor_env()})(LearnerWorker)
@@ -264,6 +255,4 @@ def learner_actor(use_gpu: bool, cpus: float):
 def level_buffer_actor(cpus: float):
     """`LevelBufferWorker` as a Ray actor, on Ray's default placement (the driver's node
     while it has room: `services.training.placement`)."""
-    import ray
-
     return ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(LevelBufferWorker)

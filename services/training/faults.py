@@ -39,6 +39,7 @@ import dataclasses
 
 import jax
 import numpy as np
+import ray
 
 from services.training import placement
 
@@ -91,13 +92,10 @@ class FaultLog:
 def lost_errors() -> tuple:
     """What a call on an actor that is gone raises: the actor's death (or, its node lost,
     its connection), or its result lost with that node's object store."""
-    import ray
-
     return ray.exceptions.RayActorError, ray.exceptions.ObjectLostError
 
 
 def kill(actor) -> None:
-    import ray
 
     try:
         ray.kill(actor)
@@ -116,8 +114,6 @@ class Workers:
 
     def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float,
                  needs: dict | None = None):
-        import ray
-
         self._new_learner, self._new_buffer = new_learner, new_buffer
         self.per_learner, self.cpu_share = per_learner, cpu_share
         self.needs = needs or {"CPU": cpu_share}
@@ -150,8 +146,6 @@ class Workers:
         An actor lost while the run starts (before its first step) loses nothing: its rows
         and the buffer's state are all here, so a learner is replaced and handed the same
         rows, and the buffer is started again with the same state."""
-        import ray
-
         self.restarts, self.next_id, self.key = None, next_id, key
         rows = lambda i: jax.tree.map(lambda a: a[self.rows_of(i)], lifetimes)  # noqa: E731
         self._replace_until_ready(range(len(self.learners)), lambda i: self.learners[i].set_lifetimes.remote(rows(i)))
@@ -184,8 +178,6 @@ class Workers:
 
     def save(self, buffer_and_cache, step: int) -> None:
         """What a dead buffer is restored from: the last checkpoint's buffer and cache."""
-        import ray
-
         self.saved, self.saved_step = ray.put(buffer_and_cache), step
 
     def close(self) -> None:
@@ -207,8 +199,6 @@ class Workers:
 
     def answers_of(self, learners, refs: list) -> dict:
         """`answers` for calls on the learners of the indices ``learners``, in order."""
-        import ray
-
         got = {}
         for i, ref in zip(learners, refs):
             try:
@@ -231,8 +221,6 @@ class Workers:
 
     def wait(self) -> None:
         """Wait for the calls in flight; note learners that died, recreate a dead buffer."""
-        import ray
-
         pending, self.pending = self.pending, []
         buffer_died = False
         for who, ref in pending:
@@ -248,8 +236,6 @@ class Workers:
 
     def call_buffer(self, method: str, *args):
         """A call on the buffer actor; if it has died, recreate it and call again."""
-        import ray
-
         while True:
             try:
                 return ray.get(getattr(self.buffer, method).remote(*args))
@@ -264,8 +250,6 @@ class Workers:
         them. Returns the buffer's report. A buffer that died is restored and the call made
         again (a learner found dead then is left for the next recovery: its rows were not
         handed new levels)."""
-        import ray
-
         while True:
             restarts, report = self.buffer.curriculum_step.options(num_returns=2).remote(
                 key, antagonist_key, lost_rows, *ended_refs
@@ -330,8 +314,6 @@ class Workers:
     def _move(self, i: int, node: str) -> int:
         """Learner ``i`` onto ``node``: its rows read, a new actor there given them, the old
         one ended. 0 (and nothing changed) when either is lost on the way."""
-        import ray
-
         try:
             life = ray.get(self.learners[i].lifetimes.remote())
         except lost_errors():
@@ -372,8 +354,6 @@ class Workers:
                 pass
 
     def _restore_buffer(self) -> None:
-        import ray
-
         kill(self.buffer)
         self.buffer = self._new_buffer(placement.replacement_share(1, self.cpu_share))
         self.pending = [(who, ref) for who, ref in self.pending if who >= 0]  # the dead actor's calls

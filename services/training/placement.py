@@ -4,6 +4,8 @@
   have room, never pinned to one, so a replacement for one that died can land on any node
   that is left. The buffer keeps Ray's default policy, which prefers the driver's node
   while it has room: then it shares the driver's fate and no other node's.
+  The one pin: a replacement learner moved back onto a node that joined again
+  (`on_node`, from `faults.Workers.rejoin`) goes exactly there or nowhere.
 * Fractional CPUs are what let N learners, the buffer and M scorers fit on a few cores.
   They are a reservation, not a limit: an actor computes on whatever cores the OS gives
   it. The run's share is the largest (at most 1) that fits every actor onto the CPUs of
@@ -17,6 +19,12 @@
 """
 
 from __future__ import annotations
+
+import ray
+# A DeveloperAPI: the public ray.available_resources() sums over nodes, and a share has to
+# fit on one.
+from ray._private.state import available_resources_per_node
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 SPREAD = "SPREAD"
 UNITS = 10_000  # Ray keeps resource amounts as integer multiples of 1/10000
@@ -45,15 +53,10 @@ def fit_share(capacities, count: int, cap: float = 1.0) -> float:
 
 def node_cpus(free: bool = False) -> list[float]:
     """CPUs of each alive node of the connected cluster: its total, or what is free now."""
-    import ray
-
     alive = {n["NodeID"]: float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n["Alive"]}
     if not free:
         return list(alive.values())
-    # A DeveloperAPI: the public ray.available_resources() sums over nodes, and a share
-    # has to fit on one. A node that died but is not yet declared dead still counts.
-    from ray._private.state import available_resources_per_node
-
+    # A node that died but is not yet declared dead still counts.
     per_node = available_resources_per_node()
     return [float(per_node.get(node, {}).get("CPU", 0.0)) for node in alive]
 
@@ -61,16 +64,11 @@ def node_cpus(free: bool = False) -> list[float]:
 def on_node(node_id: str):
     """Ray's strategy for an actor that must run on ``node_id`` (hard: it waits for that
     node, or fails when the node is gone, rather than land on a crowded one)."""
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-
     return NodeAffinitySchedulingStrategy(node_id, soft=False)
 
 
 def free_by_node() -> dict[str, dict[str, float]]:
     """``{node id: {resource: amount free now}}`` for each alive node of the connected cluster."""
-    import ray
-    from ray._private.state import available_resources_per_node  # DeveloperAPI, as in `node_cpus`
-
     per_node = available_resources_per_node()
     return {n["NodeID"]: {k: float(v) for k, v in per_node.get(n["NodeID"], {}).items()}
             for n in ray.nodes() if n["Alive"]}

@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import ray
 
 from groove_core.metatrain import MetaTrainer, MetaTrainState, commit, trainer_for
 from services.config.job import TrainJobConfig
-from services.training import faults, placement, summaries
+from services.training import actors, faults, placement, scorers, summaries
 from services.training.engine import StepClock
 
 
@@ -35,9 +36,7 @@ class RayEngine:
     learners and the buffer live in a `faults.Workers`, which every call on them goes through."""
 
     def __init__(self, job: TrainJobConfig, use_gpu: bool = False):
-        import ray
 
-        from services.training import actors, scorers
 
         self.job = job
         self.trainer: MetaTrainer = trainer_for(job.global_core())
@@ -66,8 +65,6 @@ class RayEngine:
         self.consistent = True
 
     def learner_devices(self) -> list[list[str]]:
-        import ray
-
         return ray.get([a.devices.remote() for a in self.workers.learners])
 
     # -- state ----------------------------------------------------------------------------
@@ -113,16 +110,16 @@ class RayEngine:
     # -- one meta-step --------------------------------------------------------------------
 
     def step(self) -> dict:
-        import ray
-
         # Learners change their rows during a step: if it fails half way, the remote and
         # local halves disagree and no snapshot may be taken (the last checkpoint stands).
         self.consistent = False
         w = self.workers
         clock = StepClock()
         w.rejoin()  # replacements back onto a node that joined again (a no-op while none did)
+        clock.tick("rejoin")
         key, k_learn, k_curriculum, k_antagonist = (np.asarray(k) for k in self.trainer.step_keys(self.held.key))
-        calls = w.step_learners(ray.put(jax.device_get(self.eta)), k_learn)
+        sent = jax.device_get(self.eta)
+        calls = w.step_learners(ray.put(sent), k_learn)
         clock.tick("dispatch")
         w.wait()  # a replacement's fresh start, overlapped
         clock.tick("wait_previous")
@@ -147,5 +144,6 @@ class RayEngine:
         clock.tick("metrics")
         self.timings, time_metrics = summaries.timings(clock, live)
         out.update(time_metrics)
+        out.update(summaries.traffic(summaries.nbytes(sent), live, clock.phases["gather"]))
         self.consistent = True
         return out

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import os
 import time
 from typing import Any
 
 import jax
 import numpy as np
+import ray
 
 from groove_core.curriculum.curriculum import Curriculum
 from groove_core.metatrain import MetaTrainConfig, trainer_for
@@ -84,8 +86,6 @@ class Scorer:
 def write_job(directory, key, levels, seeds, returns) -> None:
     """One job as ``<hash of its inputs>.npz``: a job run again (its scorer died) lands on
     the same file. Written whole or not at all (a scorer killed mid-write leaves a tmp)."""
-    import hashlib
-
     arrays = {"key": np.asarray(key), "seeds": np.asarray(seeds), "returns": np.asarray(returns)}
     arrays.update({f"level_{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(levels))})
     digest = hashlib.sha1()
@@ -101,8 +101,6 @@ def write_job(directory, key, levels, seeds, returns) -> None:
 
 def start_scorer(cfg: MetaTrainConfig, cpus: float):
     """A `Scorer` actor with ``cpus`` CPUs, at `SCORER_NICENESS`, spread over the nodes."""
-    import ray
-
     cls = ray.remote(num_cpus=cpus, max_restarts=0, scheduling_strategy=placement.SPREAD,
                      runtime_env={"env_vars": actor_env()})(Scorer)
     return cls.remote(cfg, SCORER_NICENESS)
@@ -141,14 +139,10 @@ class RayPool:
         return i, self.scorers[i].score.remote(*job)
 
     def ready(self, handle) -> bool:
-        import ray
-
         done, _ = ray.wait([handle[1]], timeout=0)
         return bool(done)
 
     def result(self, handle, job) -> np.ndarray:
-        import ray
-
         i, ref = handle
         while True:
             try:

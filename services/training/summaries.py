@@ -31,6 +31,20 @@ def apply_summaries(apply, eta, opt_state, summaries: list[dict]):
     return eta, opt_state, finite, step_metrics.gradient(metrics, grad_norm, finite)
 
 
+def nbytes(tree) -> int:
+    """Bytes of the arrays in ``tree`` (what crosses the network for it, less framing)."""
+    return int(sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves(tree)))
+
+
+def traffic(eta_bytes: int, summaries: list[dict], gather_s: float) -> dict:
+    """The coordinator's traffic of one step: η put once into the object store (each node
+    pulls one copy), the learners' summaries received, and the seconds spent gathering
+    them (waiting for the slowest learner included)."""
+    return {"coordinator/eta_bytes_sent": eta_bytes,
+            "coordinator/bytes_received": sum(nbytes(s) for s in summaries),
+            "time/gather_s": gather_s}
+
+
 def timings(clock: StepClock, summaries: list[dict]) -> tuple[dict, dict]:
     """``(seconds of each phase, the step's time metrics)``. The coordinator's overhead is
     the share of the step not spent in the slowest learner's jitted phase."""

@@ -113,7 +113,7 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
                                    "smoke", "--address", "auto", "--num-learners", "2", "-o", f"max_steps={steps}",
                                    "-o", "metatest_every=0", "-o", "checkpoint_every=5", "--tracking-uri", uri],
                         log="job", cwd=str(ROOT))
-    progress = re.compile(rf"\| (\d+)/{steps} \[")
+    progress = re.compile(rf"meta-step (\d+)/{steps}")  # the plain progress lines of a job's log
     deadline = time.time() + 400
     while True:
         done = [int(m) for m in progress.findall(log.read_text(errors="replace"))] if log.exists() else []
@@ -136,3 +136,135 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     replaced = client.get_metric_history(run.info.run_id, "fault/learners_replaced")
     assert max(m.value for m in replaced) >= 1
     assert max(m.step for m in client.get_metric_history(run.info.run_id, "meta/grad_norm")) >= steps - 10
+
+
+@pytest.fixture(scope="module")
+def tracked_cluster():
+    """The same recipe with a fifth host, ``mlflow``: PostgreSQL and an MLflow tracking
+    server on it (served artifacts), as deploy/mlflow configures them."""
+    why = netns_cluster.NetnsCluster.available() or (
+        None if netns_cluster.NetnsCluster.postgres_bin() else "PostgreSQL's server is not installed")
+    if why:
+        msg = f"CROSS-HOST TRACKING TESTS NOT RUN: {why}"
+        print(f"\n*** {msg} ***", file=sys.stderr)
+        warnings.warn(msg)
+        pytest.skip(msg)
+    root = Path(tempfile.mkdtemp(prefix="grvtk-", dir="/tmp"))
+    c = netns_cluster.NetnsCluster(name="grvtk", root=root, env=FAST_HEALTH_CHECK, tracking=True)
+    c.down()
+    try:
+        c.up()
+        c.start_tracking()
+        yield c
+    finally:
+        c.down()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _store(cluster, code: str) -> dict:
+    """Ask the tracking server something from the client host (the only way in): ``code``
+    sets ``out`` from ``client``, an MlflowClient of the server; returns ``out``."""
+    import json
+
+    script = ("import json, warnings; warnings.simplefilter('ignore'); from mlflow import MlflowClient; "
+              f"client = MlflowClient({cluster.tracking_uri!r}); out = {{}}\n{code}\nprint('OUT', json.dumps(out))")
+    r = cluster.exec("client", [sys.executable, "-c", script], timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (line,) = [x for x in r.stdout.splitlines() if x.startswith("OUT ")]
+    return json.loads(line.removeprefix("OUT "))
+
+
+@pytest.mark.slow
+def test_sixteen_learners_on_two_servers_with_paper_eta_report_to_postgres(tracked_cluster):
+    """Section 2 of the cluster recipe: 16 learners (8 on each simulated eight-GPU server,
+    one GPU each), small shapes but the paper's η (LSTM 256: a 1.09 MB meta-gradient),
+    60 meta-steps, submitted from the client host; its metrics and η land in the
+    PostgreSQL-backed MLflow, its model is registered there, and every step says the bytes
+    the coordinator received and sent and the seconds it spent gathering."""
+    import json
+
+    c, steps, learners = tracked_cluster, 60, 16
+    env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(c.root / "home")}})
+    job = c.popen("client", ["ray", "job", "submit", "--address", c.dashboard_url, "--working-dir", str(ROOT),
+                             "--runtime-env-json", env_json, "--", "groove", "train", "--preset", "smoke",
+                             "--address", "auto", "--num-learners", str(learners), "--tracking-uri", c.tracking_uri,
+                             "--experiment", "cross-host", "-o", f"num_lifetimes={learners}",
+                             "-o", "lifetimes_per_learner=1", "-o", "lpg.hidden=256", "-o", "lpg.cell=lstm",
+                             "-o", f"max_steps={steps}", "-o", "metatest_every=0", "-o", "checkpoint_every=20",
+                             "-o", "top_levels=0"], log="job16", cwd=str(ROOT))
+    t0 = time.time()
+    assert job.wait(timeout=3000) == 0, (c.root / "job16.log").read_text(errors="replace")[-3000:]
+    wall = time.time() - t0
+    text = (c.root / "job16.log").read_text(errors="replace")
+    assert "Traceback" not in text and "succeeded" in text
+    got = _store(c, """
+(run,) = client.search_runs([client.get_experiment_by_name("cross-host").experiment_id])
+out["status"] = run.info.status
+out["tags"] = run.data.tags
+for key in ("meta/loss", "coordinator/bytes_received", "coordinator/eta_bytes_sent", "time/gather_s", "time/step_s",
+            "fault/learners_answered"):
+    out[key] = {m.step: m.value for m in client.get_metric_history(run.info.run_id, key)}
+mv = client.get_model_version_by_alias("groove-eta", "last")
+out["model"] = {"run_id": mv.run_id, "version": mv.version, "description": mv.description, "id": run.info.run_id}
+out["artifacts"] = [a.path for a in client.list_artifacts(run.info.run_id)]
+""")
+    assert got["status"] == "FINISHED"
+    assert sorted(int(s) for s in got["meta/loss"]) == list(range(1, steps + 1))
+    assert set(got["fault/learners_answered"].values()) == {learners}
+    assert got["tags"]["groove.learner_devices"].startswith(f"{learners} learner")
+    assert got["model"]["run_id"] == got["model"]["id"] and f"meta-step {steps}" in got["model"]["description"]
+    assert "config.yaml" in got["artifacts"]  # served by the tracking host, from its own disk
+    received = sorted(got["coordinator/bytes_received"].values())
+    eta_bytes = sorted(got["coordinator/eta_bytes_sent"].values())[0]
+    assert 1.0e6 < eta_bytes < 1.2e6  # the paper's η
+    assert received[0] >= learners * eta_bytes  # every learner's summed gradient, each the size of η
+    gather = sorted(got["time/gather_s"].values())
+    step_s = sorted(got["time/step_s"].values())
+    figures = {"learners": learners, "steps": steps, "eta_bytes": eta_bytes,
+               "received_bytes_median": received[len(received) // 2],
+               "gather_s_median": gather[len(gather) // 2], "step_s_median": step_s[len(step_s) // 2],
+               "job_wall_s": round(wall, 1), "learner_devices": got["tags"]["groove.learner_devices"]}
+    print("\nFIGURES " + json.dumps(figures))
+
+
+@pytest.mark.slow
+def test_the_tracking_server_cut_off_for_a_minute_loses_nothing_and_repeats_nothing(tracked_cluster):
+    """The tracking host's link down for 60 s in the middle of a run submitted from the
+    client: the run goes on (its metrics spooled on the driver's disk and sent when the
+    link is back), and the store ends with every step's metrics once."""
+    import json
+    import re
+
+    c, steps = tracked_cluster, 40
+    env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(c.root / "home-cut")}})
+    log = c.root / "jobcut.log"
+    job = c.popen("client", ["ray", "job", "submit", "--address", c.dashboard_url, "--working-dir", str(ROOT),
+                             "--runtime-env-json", env_json, "--", "groove", "train", "--preset", "smoke",
+                             "--address", "auto", "--num-learners", "2", "--tracking-uri", c.tracking_uri,
+                             "--experiment", "tracking-cut", "-o", f"max_steps={steps}", "-o", "metatest_every=0",
+                             "-o", "checkpoint_every=10", "-o", "tracking_wait_s=300"], log="jobcut", cwd=str(ROOT))
+    progress = re.compile(rf"meta-step (\d+)/{steps}")
+    deadline = time.time() + 600
+    while True:
+        done = [int(m) for m in progress.findall(log.read_text(errors="replace"))] if log.exists() else []
+        if done and max(done) >= 8:
+            break
+        assert job.poll() is None, log.read_text(errors="replace")[-3000:]
+        assert time.time() < deadline, "the run did not reach step 8"
+        time.sleep(2)
+    at = max(done)
+    c.cut("mlflow")
+    time.sleep(60)
+    during = max(int(m) for m in progress.findall(log.read_text(errors="replace")))
+    c.mend("mlflow")
+    assert job.wait(timeout=900) == 0, log.read_text(errors="replace")[-3000:]
+    assert during > at  # training went on while the store was away
+    got = _store(c, """
+(run,) = client.search_runs([client.get_experiment_by_name("tracking-cut").experiment_id])
+out["status"] = run.info.status
+out["steps"] = [m.step for m in client.get_metric_history(run.info.run_id, "meta/loss")]
+""")
+    assert got["status"] == "FINISHED"
+    assert sorted(got["steps"]) == list(range(1, steps + 1))  # every step once: nothing lost, nothing twice
+    print(f"\ntracking host cut for 60 s from step {at}: the run reached step {during} meanwhile; "
+          f"all {steps} steps in the store once")

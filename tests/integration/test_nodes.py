@@ -53,13 +53,15 @@ def nodes():
 class Train:
     """`groove train` joined to ``nodes``, in a subprocess, its output collected."""
 
-    def __init__(self, nodes: RayNodes, tmp: Path):
+    def __init__(self, nodes: RayNodes, tmp: Path, steps: int = STEPS):
         from services.runtime import paths
 
+        self.steps = steps
         self.uri = paths.sqlite_uri(tmp / "mlflow.db")
         cmd = [str(Path(sys.executable).parent / "groove"), "train", "--preset", "smoke", "--address", nodes.address,
                "--tracking-uri", self.uri, "--checkpoint-dir", str(tmp / "ckpt"), "--num-learners", str(LEARNERS),
-               "--max-steps", str(STEPS), "--checkpoint-every", str(EVERY), "-o", f"lifetimes_per_learner={PER_LEARNER}",
+               "--max-steps", str(steps),
+               "--checkpoint-every", str(EVERY), "-o", f"lifetimes_per_learner={PER_LEARNER}",
                "-o", f"num_scorers={SCORERS}", "-o", "top_levels=0"]
         env = nodes.env(GROOVE_HOME=str(tmp / "home"), JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                         PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
@@ -87,17 +89,22 @@ class Train:
         raise AssertionError(self.output[-3000:])
 
     def wait_step(self, step: int) -> None:
+        self.wait_metric("meta/loss", lambda m: m.step >= step)
+
+    def wait_metric(self, key: str, pred) -> int:
+        """Waits until a logged point of ``key`` satisfies ``pred``; returns its step."""
         from mlflow import MlflowClient
 
         run_id = self.run_id()  # the store exists once the run does: no second process creating it
         client = MlflowClient(self.uri)
         deadline = time.monotonic() + 400
         while time.monotonic() < deadline:
-            if max((m.step for m in client.get_metric_history(run_id, "meta/loss")), default=0) >= step:
-                return
+            hits = [m.step for m in client.get_metric_history(run_id, key) if pred(m)]
+            if hits:
+                return min(hits)
             assert self.proc.poll() is None, self.output[-3000:]
             time.sleep(0.2)
-        raise AssertionError(f"no meta-step {step} logged: {self.output[-3000:]}")
+        raise AssertionError(f"no {key} as asked: {self.output[-3000:]}")
 
     def finish(self) -> dict:
         """Waits for the run; returns ``{metric key: {step: (value, timestamp s)}}``."""
@@ -109,7 +116,7 @@ class Train:
             if self.proc.poll() is None:
                 self.proc.kill()
         self._reader.join(timeout=10)
-        assert code == 0 and f"finished {STEPS} meta-steps" in self.output, self.output[-4000:]
+        assert code == 0 and f"finished {self.steps} meta-steps" in self.output, self.output[-4000:]
         assert "Traceback" not in self.output, self.output[-4000:]
         client = MlflowClient(self.uri)
         run = client.get_run(self.run_id())
@@ -120,7 +127,7 @@ class Train:
             series[key] = {m.step: (m.value, m.timestamp / 1000) for m in history}
             if key.startswith(("meta/", "fault/")):
                 assert len(series[key]) == len(history), key  # one point per step
-        assert sorted(series["meta/loss"]) == list(range(1, STEPS + 1))  # every meta-step, once
+        assert sorted(series["meta/loss"]) == list(range(1, self.steps + 1))  # every meta-step, once
         return series
 
 
@@ -246,3 +253,47 @@ def test_lost_buffer_node_restores_the_buffer_from_the_last_checkpoint(nodes, tm
     recovery_figures("buffer node lost", series, killed_at, fault, recovered,
                      buffer_steps_rolled_back=fault - 1 - restored_from, learners_lost=len(lost_learners),
                      lifetimes_lost=lifetimes_lost)
+
+
+REJOIN_STEPS = 30
+
+
+@pytest.mark.slow  # a 30-step run on three nodes, about 4 minutes here (rejoin's unit test is in the default suite)
+def test_replacements_move_onto_a_node_that_joins_and_the_run_is_spread_again(nodes, tmp_path):
+    """A worker node goes, its learner is replaced on the node that is left; then a node
+    joins (a supervisor starting the lost server's Ray again: a new node id), and the
+    replacement moves onto it between steps with its rows, so the run is back to one
+    learner a node."""
+    for name in ("node_e", "node_f"):
+        if len(nodes.alive_workers()) < 2:
+            nodes.add(name, 2)
+    run = Train(nodes, tmp_path, steps=REJOIN_STEPS)
+    run.wait_step(KILL_AFTER)
+    placed = alive(nodes.actors())
+    (buffer_node,) = {a["node"] for a in placed if a["class"] == "LevelBufferWorker"}
+    victim = next(a["node"] for a in placed if a["class"] == "LearnerWorker" and a["node"] != buffer_node)
+    killed_at = nodes.kill(victim)
+    replaced = run.wait_metric("fault/learners_replaced", lambda m: m.value > 0)
+    crowded = [a for a in alive(nodes.actors()) if a["class"] == "LearnerWorker"]
+    assert {a["node"] for a in crowded} == {buffer_node}  # both learners on the node left
+    nodes.add("node_g", 2)
+    joined_at = time.time()
+    series = run.finish()
+
+    rejoined = first_step(series, "fault/learners_rejoined", lambda v: v > 0)
+    assert series["fault/learners_rejoined"][REJOIN_STEPS][0] == 1
+    assert series["fault/learners_replaced"][REJOIN_STEPS][0] == 1  # moved, not lost again
+    assert all(v == 0 for s, (v, _) in series["fault/lost_lifetimes"].items() if s > replaced + 1)
+    # Where each learner's rows ended up (the run is over, so its actors are too): the
+    # newest actor of each, one on the node that joined, started after it joined.
+    last = {}
+    for a in sorted(nodes.actors(), key=lambda a: a["start_ms"]):
+        if a["class"] == "LearnerWorker" and a["pid"]:
+            last[a["repr"]] = a
+    assert sorted(a["node"] for a in last.values()) == sorted([buffer_node, "node_g"])
+    (moved,) = [a for a in last.values() if a["node"] == "node_g"]
+    assert moved["start_ms"] > joined_at * 1000 and moved["cpus"] == SHARE
+    ts = {s: t for s, (_, t) in series["meta/loss"].items()}
+    recovery_figures("learner rejoins a node that joined", series, killed_at, replaced, rejoined,
+                     steps_from_join_to_rejoin=rejoined - max(s for s, t in ts.items() if t <= joined_at),
+                     seconds_from_join_to_rejoin=ts[rejoined] - joined_at)

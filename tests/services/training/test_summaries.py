@@ -48,3 +48,13 @@ def test_overhead_is_the_share_of_the_step_outside_the_slowest_learner():
     phases, metrics = summaries.timings(clock, [{"seconds": 1e6}, {"seconds": 2e6}])
     assert phases["learner_mean"] == 1.5e6 and metrics["time/learner_jit_s"] == 2e6
     assert metrics["time/coordinator_overhead"] < 0
+
+
+def test_traffic_counts_the_bytes_of_what_was_received():
+    grad = {"w": np.zeros((256, 4), np.float32), "b": np.zeros(4, np.float32)}  # 4112 bytes
+    answers = [{"grad": grad, "count": 3, "metrics": {"x": np.zeros(3, np.float32)}, "ended": 0, "seconds": 0.5}] * 2
+    assert summaries.nbytes(grad) == 4112
+    got = summaries.traffic(4112, answers, gather_s=0.25)
+    # each answer: the gradient, 3 metrics floats, and the three scalars (8 bytes each as numpy)
+    assert got == {"coordinator/eta_bytes_sent": 4112, "coordinator/bytes_received": 2 * (4112 + 12 + 3 * 8),
+                   "time/gather_s": 0.25}
