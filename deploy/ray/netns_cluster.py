@@ -196,7 +196,7 @@ class NetnsCluster:
         owner = pwd.getpwnam(PG_USER)
         if not data.exists():
             pwfile.write_text(secrets.token_hex(16))
-            self.root.chmod(0o755)  # PostgreSQL's user must reach its files under root (the token stays 0600)
+            self.root.chmod(0o755)  # PostgreSQL's user must reach its files (the token stays 0600)
             for p in (data, sock):
                 p.mkdir()
                 os.chown(p, owner.pw_uid, owner.pw_gid)
@@ -223,10 +223,13 @@ class NetnsCluster:
                                         "-c", "CREATE DATABASE mlflow"], env=pg_env)
             if made.returncode:
                 raise RuntimeError(f"could not create the mlflow database: {made.stderr.strip()}")
+        # The store's URI, password and all, goes in the environment, not on a command line
+        # that every user of the machine can read with ps.
+        store = f"postgresql://mlflow:{password}@{addr}:{PG_PORT}/mlflow"
         self.procs["mlflow"] = self.popen("mlflow", [
             str(BIN / "mlflow"), "server", "--host", addr, "--port", str(MLFLOW_PORT), "--workers", "1",
-            "--backend-store-uri", f"postgresql://mlflow:{password}@{addr}:{PG_PORT}/mlflow",
-            "--serve-artifacts", "--artifacts-destination", str(self.root / "mlartifacts")], log="mlflow")
+            "--serve-artifacts", "--artifacts-destination", str(self.root / "mlartifacts")], log="mlflow",
+            env=self.env(MLFLOW_BACKEND_STORE_URI=store))
         probe = f"import urllib.request; urllib.request.urlopen('{self.tracking_uri}/health', timeout=5).read()"
         while self.exec("client", [sys.executable, "-c", probe], timeout=30).returncode:
             if time.time() > deadline or self.procs["mlflow"].poll() is not None:
