@@ -9,6 +9,8 @@ import numpy as np
 
 from services.metatest.baseline_cache import as_array
 
+CURVES_SHOWN = 16  # learning curves on the curves figure's page
+
 
 def write_plots(result: dict, directory: str | Path) -> list[Path]:
     """curves (mean learning curve per environment), scores (the distribution of
@@ -22,18 +24,32 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     suite, method = result["suite"], figures.label(result["method"])
     out = []
 
-    names = list(result["envs"])[:16]  # a readable page; the JSON holds every curve
+    total = len(result["envs"])
+    names = list(result["envs"])[:CURVES_SHOWN]  # a readable page; the JSON holds every curve
     cols = min(4, len(names))
     rows = -(-len(names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
-    for ax, name in zip(axes.ravel(), names):
+    for i, (ax, name) in enumerate(zip(axes.ravel(), names)):
         e = result["envs"][name]
-        ax.plot(e["curve_updates"], as_array(e["curve"]), marker=".")
+        ax.plot(e["curve_updates"], as_array(e["curve"]), marker=".", label=method)
+        # The references at the same budget: A2C's final return, and the DP optimum.
+        if e.get("a2c_return") is not None and math.isfinite(e["a2c_return"]):
+            ax.axhline(e["a2c_return"], color="k", ls=":", lw=1, label="A2C (final)")
+        if e.get("optimal_return") is not None:
+            ax.axhline(e["optimal_return"], color="tab:green", ls="--", lw=1, label="optimum (DP)")
         ax.set_title(name, fontsize=9)
         ax.tick_params(labelsize=7)
+        if i % cols == 0:
+            ax.set_ylabel("episode return", fontsize=8)
+        if i >= len(names) - cols:
+            ax.set_xlabel("agent updates", fontsize=8)
+        if i == 0:
+            ax.legend(fontsize=6)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
-    fig.suptitle(f"{suite}: training-episode return vs agent updates ({method})", fontsize=10)
+    shown = f"the first {len(names)} of {total} environments (all in the JSON)" if total > len(names) else \
+        f"{total} environments"
+    fig.suptitle(f"{suite}: training-episode return vs agent updates ({method}), {shown}", fontsize=10)
     out += figures.save(fig, directory / f"{suite}_curves.png")
 
     means = {n: float(np.mean(as_array(e["normalized"]))) for n, e in result["envs"].items()}

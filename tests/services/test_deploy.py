@@ -456,7 +456,8 @@ def test_onprem_keeps_token_auth_on_and_distributes_the_token():
 
 def test_no_deploy_file_turns_ray_auth_off():
     for path in sorted(DEPLOY.rglob("*")):
-        if path.is_file():
+        # (Python's bytecode of deploy/ray/netns_cluster.py, written once a test has imported it, is no deploy file.)
+        if path.is_file() and "__pycache__" not in path.parts:
             text = path.read_text()
             assert not re.search(r"RAY_AUTH_MODE\W+disabled", text), path
             assert not re.search(r"mode:\s*disabled", text), path
