@@ -1,5 +1,6 @@
-"""Small hand-built levels shared by tests of the update rules."""
+"""Small hand-built levels, and a rollout on one, shared by tests of the update rules."""
 
+import jax
 import jax.numpy as jnp
 
 from groove_core.envs.gridworld import MAX_OBJECTS, MAX_SIZE
@@ -21,3 +22,18 @@ def corner_level():
         obj_p_respawn=f([0.0, 0.0]),
         max_steps=jnp.int32(12),
     )
+
+
+def dense_rollout(env, agent, noise: float):
+    """``(params, rollout)``: a tabular agent whose tables are perturbed by ``noise`` (so
+    advantages and log-probs are not all alike) and its 6-step rollout in 8 envs of the
+    handcrafted ``dense`` level."""
+    from groove_core.evaluation.returns import agent_policy
+    from groove_core.rollout import collect, reset_envs
+
+    level = handcrafted_level("dense")
+    params = agent.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
+    params = jax.tree.map(lambda p: p + noise * jax.random.normal(jax.random.PRNGKey(1), p.shape), params)
+    state = reset_envs(jax.random.PRNGKey(2), env, level, 8)
+    rollout, _ = collect(jax.random.PRNGKey(3), env, agent_policy(agent, params), state, level, 6)
+    return params, rollout

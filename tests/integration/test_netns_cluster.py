@@ -9,6 +9,8 @@ loudly, as the full-disk test does.
 from __future__ import annotations
 
 import importlib.util
+import json
+import re
 import shutil
 import subprocess
 import sys
@@ -30,14 +32,18 @@ FAST_HEALTH_CHECK = {"RAY_health_check_period_ms": "1000", "RAY_health_check_tim
                      "RAY_health_check_failure_threshold": "5"}
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    why = netns_cluster.NetnsCluster.available()
+def skip_loudly(what: str, why: str | None) -> None:
+    """Skip, with a line on stderr and a warning, when ``why`` says these tests cannot run here."""
     if why:
-        msg = f"CROSS-HOST TESTS NOT RUN: {why}"
+        msg = f"{what} NOT RUN: {why}"
         print(f"\n*** {msg} ***", file=sys.stderr)
         warnings.warn(msg)
         pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    skip_loudly("CROSS-HOST TESTS", netns_cluster.NetnsCluster.available())
     # A short root: Ray's unix sockets live under each host's temp dir (a 107-byte limit).
     root = Path(tempfile.mkdtemp(prefix="grvtst-", dir="/tmp"))
     c = netns_cluster.NetnsCluster(name="grvtst", root=root, env=FAST_HEALTH_CHECK)
@@ -94,13 +100,27 @@ def test_a_cut_server_is_declared_dead_and_rejoins_when_its_node_is_started_agai
     print(f"\ncut w2: declared dead after {detect_s:.1f} s; its restarted node joined in {rejoin_s:.1f} s")
 
 
+def logged_step(log: Path, steps: int) -> int:
+    """The last meta-step a job's log names (its plain ``meta-step N/M`` progress lines), 0 before any."""
+    done = re.findall(rf"meta-step (\d+)/{steps}", log.read_text(errors="replace")) if log.exists() else []
+    return max(map(int, done), default=0)
+
+
+def wait_for_step(job, log: Path, steps: int, step: int, timeout: float) -> int:
+    """Waits until the job submitted as ``job`` (its log ``log``) has logged ``step``; returns the step it logged."""
+    deadline = time.time() + timeout
+    while (at := logged_step(log, steps)) < step:
+        assert job.poll() is None, log.read_text(errors="replace")[-3000:]
+        assert time.time() < deadline, f"the run did not reach step {step}"
+        time.sleep(2)
+    return at
+
+
 @pytest.mark.slow
 def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     """`ray job submit` from the client host, as docs/cluster.md tells a user; one learner
     on each server; w2's link is cut for longer than the head's node timeout mid-run, then
     its node is started again. The run finishes, its learner on w2 replaced."""
-    import re
-
     from mlflow import MlflowClient
 
     steps = 30
@@ -113,15 +133,7 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
                                    "smoke", "--address", "auto", "--num-learners", "2", "-o", f"max_steps={steps}",
                                    "-o", "metatest_every=0", "-o", "checkpoint_every=5", "--tracking-uri", uri],
                         log="job", cwd=str(ROOT))
-    progress = re.compile(rf"meta-step (\d+)/{steps}")  # the plain progress lines of a job's log
-    deadline = time.time() + 400
-    while True:
-        done = [int(m) for m in progress.findall(log.read_text(errors="replace"))] if log.exists() else []
-        if done and max(done) >= 8:
-            break
-        assert job.poll() is None, log.read_text(errors="replace")[-3000:]
-        assert time.time() < deadline, "the run did not reach step 8"
-        time.sleep(2)
+    wait_for_step(job, log, steps, 8, timeout=400)
     cluster.cut("w2")
     time.sleep(25)  # past the head's node timeout (about 12 s here)
     cluster.mend("w2")
@@ -142,13 +154,8 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
 def tracked_cluster():
     """The same recipe with a fifth host, ``mlflow``: PostgreSQL and an MLflow tracking
     server on it (served artifacts), as deploy/mlflow configures them."""
-    why = netns_cluster.NetnsCluster.available() or (
-        None if netns_cluster.NetnsCluster.postgres_bin() else "PostgreSQL's server is not installed")
-    if why:
-        msg = f"CROSS-HOST TRACKING TESTS NOT RUN: {why}"
-        print(f"\n*** {msg} ***", file=sys.stderr)
-        warnings.warn(msg)
-        pytest.skip(msg)
+    skip_loudly("CROSS-HOST TRACKING TESTS", netns_cluster.NetnsCluster.available() or (
+        None if netns_cluster.NetnsCluster.postgres_bin() else "PostgreSQL's server is not installed"))
     root = Path(tempfile.mkdtemp(prefix="grvtk-", dir="/tmp"))
     c = netns_cluster.NetnsCluster(name="grvtk", root=root, env=FAST_HEALTH_CHECK, tracking=True)
     c.down()
@@ -164,8 +171,6 @@ def tracked_cluster():
 def _store(cluster, code: str) -> dict:
     """Ask the tracking server something from the client host (the only way in): ``code``
     sets ``out`` from ``client``, an MlflowClient of the server; returns ``out``."""
-    import json
-
     script = ("import json, warnings; warnings.simplefilter('ignore'); from mlflow import MlflowClient; "
               f"client = MlflowClient({cluster.tracking_uri!r}); out = {{}}\n{code}\nprint('OUT', json.dumps(out))")
     r = cluster.exec("client", [sys.executable, "-c", script], timeout=180)
@@ -181,8 +186,6 @@ def test_sixteen_learners_on_two_servers_with_paper_eta_report_to_postgres(track
     60 meta-steps, submitted from the client host; its metrics and η land in the
     PostgreSQL-backed MLflow, its model is registered there, and every step says the bytes
     the coordinator received and sent and the seconds it spent gathering."""
-    import json
-
     c, steps, learners = tracked_cluster, 60, 16
     env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(c.root / "home")}})
     job = c.popen("client", ["ray", "job", "submit", "--address", c.dashboard_url, "--working-dir", str(ROOT),
@@ -232,9 +235,6 @@ def test_the_tracking_server_cut_off_for_a_minute_loses_nothing_and_repeats_noth
     """The tracking host's link down for 60 s in the middle of a run submitted from the
     client: the run goes on (its metrics spooled on the driver's disk and sent when the
     link is back), and the store ends with every step's metrics once."""
-    import json
-    import re
-
     c, steps = tracked_cluster, 40
     env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(c.root / "home-cut")}})
     log = c.root / "jobcut.log"
@@ -243,19 +243,10 @@ def test_the_tracking_server_cut_off_for_a_minute_loses_nothing_and_repeats_noth
                              "--address", "auto", "--num-learners", "2", "--tracking-uri", c.tracking_uri,
                              "--experiment", "tracking-cut", "-o", f"max_steps={steps}", "-o", "metatest_every=0",
                              "-o", "checkpoint_every=10", "-o", "tracking_wait_s=300"], log="jobcut", cwd=str(ROOT))
-    progress = re.compile(rf"meta-step (\d+)/{steps}")
-    deadline = time.time() + 600
-    while True:
-        done = [int(m) for m in progress.findall(log.read_text(errors="replace"))] if log.exists() else []
-        if done and max(done) >= 8:
-            break
-        assert job.poll() is None, log.read_text(errors="replace")[-3000:]
-        assert time.time() < deadline, "the run did not reach step 8"
-        time.sleep(2)
-    at = max(done)
+    at = wait_for_step(job, log, steps, 8, timeout=600)
     c.cut("mlflow")
     time.sleep(60)
-    during = max(int(m) for m in progress.findall(log.read_text(errors="replace")))
+    during = logged_step(log, steps)
     c.mend("mlflow")
     assert job.wait(timeout=900) == 0, log.read_text(errors="replace")[-3000:]
     assert during > at  # training went on while the store was away

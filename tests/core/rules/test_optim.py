@@ -12,13 +12,13 @@ import pytest
 
 from groove_core.agents.networks import make_agent
 from groove_core.envs.gridworld import GridWorld
-from groove_core.envs.levels import handcrafted_level
-from groove_core.evaluation.returns import agent_policy
 from groove_core.lpg.rule import LPGRule
-from groove_core.rollout import collect, gae, reset_envs
+from groove_core.rollout import gae
 from groove_core.rules import optim
 from groove_core.rules.a2c import A2C
 from groove_core.rules.ppo import PPO
+
+from tiny_levels import dense_rollout
 
 ENV = GridWorld("tabular")
 AGENT = make_agent("tabular", ENV)
@@ -26,12 +26,7 @@ AGENT = make_agent("tabular", ENV)
 
 @pytest.fixture(scope="module")
 def setup():
-    level = handcrafted_level("dense")
-    params = AGENT.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
-    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(1), p.shape), params)
-    state = reset_envs(jax.random.PRNGKey(2), ENV, level, 8)
-    rollout, _ = collect(jax.random.PRNGKey(3), ENV, agent_policy(AGENT, params), state, level, 6)
-    return params, rollout
+    return dense_rollout(ENV, AGENT, noise=0.3)
 
 
 @pytest.mark.parametrize("rule", [A2C(), PPO(), LPGRule(), optim.ValueCritic()], ids=lambda r: type(r).__name__)

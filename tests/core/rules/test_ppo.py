@@ -12,15 +12,13 @@ from groove_core.agents.networks import make_agent
 from groove_core.envs.gridworld import GridWorld
 from groove_core.envs.levels import handcrafted_level
 from groove_core.envs.optimal import optimal_return
-from groove_core.evaluation.returns import agent_policy
 from groove_core.evaluation.train import make_train, make_train_batch
-from groove_core.rollout import collect, reset_envs
 from groove_core.rules.a2c import A2C
 from groove_core.rules.optim import NetworkOptimizer
 from groove_core.rules.ppo import PPO
 from groove_core.rules import optim
 
-from tiny_levels import corner_level
+from tiny_levels import corner_level, dense_rollout
 
 ENV = GridWorld("tabular")
 AGENT = make_agent("tabular", ENV)
@@ -28,12 +26,7 @@ AGENT = make_agent("tabular", ENV)
 
 @pytest.fixture(scope="module")
 def setup():
-    level = handcrafted_level("dense")
-    params = AGENT.init(jax.random.PRNGKey(0), jnp.zeros((1,), jnp.int32))
-    params = jax.tree.map(lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(1), p.shape), params)
-    state = reset_envs(jax.random.PRNGKey(2), ENV, level, 8)
-    rollout, _ = collect(jax.random.PRNGKey(3), ENV, agent_policy(AGENT, params), state, level, 6)
-    return params, rollout
+    return dense_rollout(ENV, AGENT, noise=0.1)
 
 
 def _update(rule, params, rollout, key):
