@@ -53,12 +53,9 @@ def fit_share(capacities, count: int, cap: float = 1.0) -> float:
 
 def node_cpus(free: bool = False) -> list[float]:
     """CPUs of each alive node of the connected cluster: its total, or what is free now."""
-    alive = {n["NodeID"]: float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n["Alive"]}
-    if not free:
-        return list(alive.values())
-    # A node that died but is not yet declared dead still counts.
-    per_node = available_resources_per_node()
-    return [float(per_node.get(node, {}).get("CPU", 0.0)) for node in alive]
+    if free:
+        return [r.get("CPU", 0.0) for r in free_by_node().values()]
+    return [float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n["Alive"]]
 
 
 def on_node(node_id: str):
@@ -68,7 +65,8 @@ def on_node(node_id: str):
 
 
 def free_by_node() -> dict[str, dict[str, float]]:
-    """``{node id: {resource: amount free now}}`` for each alive node of the connected cluster."""
+    """``{node id: {resource: amount free now}}`` for each alive node of the connected
+    cluster (a node that died but is not yet declared dead still counts)."""
     per_node = available_resources_per_node()
     return {n["NodeID"]: {k: float(v) for k, v in per_node.get(n["NodeID"], {}).items()}
             for n in ray.nodes() if n["Alive"]}
