@@ -124,7 +124,18 @@ def _scene(level: Level, title: str, heat: np.ndarray | None = None, paths=()) -
 def _to_image(size, shapes) -> Image.Image:
     img = Image.new("RGB", size, _BG)
     draw = ImageDraw.Draw(img)
+    layer = None  # the half-transparent lines drawn since the last opaque shape
     for kind, *args in shapes:
+        if kind == "line":
+            points, colour, alpha, width = args
+            layer = layer or Image.new("RGBA", img.size, (0, 0, 0, 0))
+            ImageDraw.Draw(layer).line(points, fill=colour + (alpha,), width=width, joint="curve")
+            continue
+        if layer is not None:
+            # Composited once for a run of lines, so what is under them shows through and
+            # where a path crosses itself it is not darker.
+            img, layer = Image.alpha_composite(img.convert("RGBA"), layer).convert("RGB"), None
+            draw = ImageDraw.Draw(img)
         if kind == "rect":
             box, fill, outline, radius = args
             if radius:
@@ -134,15 +145,11 @@ def _to_image(size, shapes) -> Image.Image:
         elif kind == "ellipse":
             box, fill, outline, width = args
             draw.ellipse(box, fill=fill, outline=outline, width=width)
-        elif kind == "text":
+        else:
             xy, text, fill, size_pt, centred = args
             draw.text(xy, text, fill=fill, font=_font(size_pt), anchor="mm" if centred else None)
-        else:  # a half-transparent line: composited, so what is under it shows through
-            points, colour, alpha, width = args
-            layer = Image.new("RGBA", img.size, (0, 0, 0, 0))
-            ImageDraw.Draw(layer).line(points, fill=colour + (alpha,), width=width, joint="curve")
-            img = Image.alpha_composite(img.convert("RGBA"), layer).convert("RGB")
-            draw = ImageDraw.Draw(img)
+    if layer is not None:
+        img = Image.alpha_composite(img.convert("RGBA"), layer).convert("RGB")
     return img
 
 
