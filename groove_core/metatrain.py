@@ -31,7 +31,6 @@ import optax
 from flax import struct
 
 from groove_core import lifetimes as lt
-from groove_core import records
 from groove_core import step_metrics
 from groove_core.agents.networks import make_agent
 from groove_core.curriculum import antagonist_cache, scores
@@ -190,13 +189,9 @@ class MetaTrainer:
     def init(self) -> MetaTrainState:
         """`initial_state` with the antagonists of the first levels trained and cached."""
         state = self.initial_state()
-        k_ant = self._init_keys()[3]
         life = state.lifetimes
-        first = records.Restarts(rows=jnp.arange(life.size), valid=jnp.ones(life.size, bool), levels=life.levels,
-                                 level_ids=life.level_ids, key=k_ant)
-        refresh = records.AntagonistRefresh(k_ant, self.curriculum.keep_ids(state.buffer), first,
-                                            np.zeros(life.size, bool))
-        return state.replace(cache=self.curriculum.score_handed_out(state.cache, refresh))
+        first = self.curriculum.score_live(state.buffer, state.cache, life.level_ids, life.levels, self._init_keys()[3])
+        return state if first is None else state.replace(cache=self.curriculum.score_handed_out(state.cache, first))
 
     # -- one meta-step --------------------------------------------------------------------
 

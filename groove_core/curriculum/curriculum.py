@@ -130,10 +130,11 @@ class Curriculum:
         metrics = step_metrics.ended(ended, outcome, self.needs_antagonist)
         return CurriculumStep(buffer, restarts, refresh, metrics, int(np.asarray(ended.evaluated).sum()))
 
-    def rescore(self, buffer: BufferState, cache, live_ids, live_levels, key) -> AntagonistRefresh | None:
-        """After a restore: the refresh that trains again the antagonists of the levels in
-        flight (``live_ids`` [L] and their levels) that ``cache`` has nothing folded in
-        for, as fresh levels (their seeds); None when none is missing."""
+    def score_live(self, buffer: BufferState, cache, live_ids, live_levels, key) -> AntagonistRefresh | None:
+        """The refresh that trains the antagonists of the levels in flight (``live_ids`` [L]
+        and their levels) that ``cache`` has nothing folded in for, as fresh levels (their
+        seeds); None when none is missing. A run's first levels (an empty cache) and a
+        restored buffer's levels in flight both start this way."""
         ids = np.asarray(live_ids, np.int32)
         missing = self.cache_lookup(cache, ids)[1] == 0
         if not (self.needs_antagonist and missing.any()):

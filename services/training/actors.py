@@ -208,7 +208,7 @@ class LevelBufferWorker:
         self.set_state(buffer, cache)
         # (No levels: every learner died too; their rows restart as lost rows and are scored then.)
         if live_levels is not None:
-            again = self.curriculum.rescore(self.buffer, self.book.cache(), live_ids, live_levels, key)
+            again = self.curriculum.score_live(self.buffer, self.book.cache(), live_ids, live_levels, key)
             if again is not None:
                 self.book.refresh(again)
 
