@@ -216,11 +216,12 @@ class NetnsCluster:
             if time.time() > deadline:
                 raise TimeoutError(f"PostgreSQL did not start; see {self.root / 'postgres.log'}")
             time.sleep(1)
-        exists = self.exec("mlflow", ["psql", "-h", addr, "-p", str(PG_PORT), "-U", "mlflow", "-d", "postgres", "-tAc",
-                                      "SELECT 1 FROM pg_database WHERE datname = 'mlflow'"], env=pg_env)
-        if exists.stdout.strip() != "1":
-            made = self.exec("mlflow", ["psql", "-h", addr, "-p", str(PG_PORT), "-U", "mlflow", "-d", "postgres",
-                                        "-c", "CREATE DATABASE mlflow"], env=pg_env)
+        def psql(sql: str) -> subprocess.CompletedProcess:
+            return self.exec("mlflow", ["psql", "-h", addr, "-p", str(PG_PORT), "-U", "mlflow", "-d", "postgres",
+                                        "-tAc", sql], env=pg_env)
+
+        if psql("SELECT 1 FROM pg_database WHERE datname = 'mlflow'").stdout.strip() != "1":
+            made = psql("CREATE DATABASE mlflow")
             if made.returncode:
                 raise RuntimeError(f"could not create the mlflow database: {made.stderr.strip()}")
         # The store's URI, password and all, goes in the environment, not on a command line
