@@ -13,7 +13,9 @@ One meta-step (`MetaTrainer.step`):
      antagonists of the handed-out levels are trained and cached at once (it does not
      depend on η), so they are there when those lifetimes end;
   4. the rows restart on their new levels (`LearnerPhase.restart`).
-The Ray engine composes the same functions across actors. All randomness comes from keys
+Locally, 1–4 are one compiled call (`MetaTrainer.traced_step`) over fixed shapes, the
+ended rows masked; the antagonists of handed-out levels, whose work depends on how many
+there are, follow it. The Ray engine composes the same functions across actors. All randomness comes from keys
 in `MetaTrainState`, so a run is a function of its seed and resuming from a saved state
 continues it exactly.
 """
@@ -41,7 +43,7 @@ from groove_core.evaluation.train import Trainer
 from groove_core.lpg.meta import MetaConfig, make_meta_optimizer
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
-from groove_core.phases import LearnerPhase
+from groove_core.phases import LearnerPhase, eval_chunk
 from groove_core.rules.a2c import A2C
 
 
@@ -122,7 +124,10 @@ class MetaTrainer:
         # The longest lifetime a level can have, in whole meta-steps (as `generate` rounds).
         self.max_lifetime = int(lt.lifetime_lengths(np.asarray(cfg.levels.lifetime_range[1]), k))
         self.optimizer = make_meta_optimizer(cfg.meta_lr, cfg.meta_clip)
-        self.learner = LearnerPhase(self.env, self.agent, self.rule, cfg.meta, cfg.eval_episodes)
+        # Rows expected to end per step: each lives its mean length / K meta-steps.
+        ends = cfg.num_lifetimes * k / float(np.mean(lt.lifetime_lengths(np.asarray(cfg.levels.lifetime_range), k)))
+        self.learner = LearnerPhase(self.env, self.agent, self.rule, cfg.meta, cfg.eval_episodes,
+                                    eval_chunk(cfg.num_lifetimes, ends))
         score_fn = scores.get_score_function(cfg.curriculum.score)
         antagonist = Trainer(
             self.env, self.agent, _antagonist_rule(cfg.antagonist.algo), num_updates=self.max_lifetime,
@@ -135,7 +140,7 @@ class MetaTrainer:
             needs_antagonist="antagonist_return" in score_fn.needs or cfg.track_normalized_return,
             num_lifetimes=cfg.num_lifetimes,
         )
-        self._apply = jax.jit(self.apply_gradient)
+        self._step = jax.jit(self.traced_step)
 
     @property
     def needs_antagonist(self) -> bool:
@@ -195,21 +200,38 @@ class MetaTrainer:
 
     # -- one meta-step --------------------------------------------------------------------
 
-    def step(self, state: MetaTrainState) -> tuple[MetaTrainState, dict]:
-        """One meta-step; returns the new state and host-side metrics (floats). The Ray
-        engine runs the same four calls, each on the actor that holds its data: the
-        learner half, the η update, the curriculum half, `commit`."""
+    def traced_step(self, state: MetaTrainState):
+        """The meta-step up to the antagonists, traceable (`step` compiles it into one
+        call): the learner half on all rows (the ended ones masked, not picked out), the
+        η update, the curriculum phase, the restarts, `commit`. Returns ``(state, parts,
+        antagonist_key)``; ``parts`` is what the host's part of the step reads: the
+        per-row metrics, the gradient's norm and finiteness, the `Ended` of all rows, the
+        `Restarts` and the phase's outcome."""
         key, k_learn, k_curriculum, k_antagonist = self.step_keys(state.key)
-        grad_sum, count, metrics, ended, life = self.learner.step(state.eta, state.lifetimes, k_learn)
-        eta, opt_state, grad_norm, finite = self._apply(state.eta, state.opt_state, grad_sum, count)
+        rows = jnp.arange(self.cfg.num_lifetimes, dtype=jnp.int32)
+        grad_sum, metrics, ended, life = self.learner.traced_step(state.eta, state.lifetimes, k_learn, rows)
+        eta, opt_state, grad_norm, finite = self.apply_gradient(state.eta, state.opt_state, grad_sum, rows.shape[0])
+        buffer, restarts, outcome = self.curriculum.traced_phase(state.buffer, state.cache, ended, k_curriculum)
+        life = self.learner.traced_restart(life, restarts, jnp.int32(0))
+        evaluated = jnp.sum(ended.evaluated.astype(jnp.int32))
+        state = commit(state.replace(lifetimes=life, buffer=buffer), eta, opt_state, key, finite, evaluated)
+        return state, (metrics, grad_norm, finite, ended, restarts, outcome), k_antagonist
+
+    def step(self, state: MetaTrainState) -> tuple[MetaTrainState, dict]:
+        """One meta-step; returns the new state and host-side metrics (floats). One
+        compiled call (`traced_step`), then the host's part: `Curriculum.finish` (the
+        metrics and the antagonist refresh) and, when levels were handed out, their
+        antagonists (`Curriculum.score_handed_out`, whose work depends on how many).
+        The Ray engine runs the same pieces, each on the actor that holds its data."""
+        state, (metrics, grad_norm, finite, ended, restarts, outcome), k_antagonist = self._step(state)
         out = step_metrics.gradient(metrics, grad_norm, finite)
-        half = self.curriculum.step(state.buffer, state.cache, ended, k_curriculum, k_antagonist)
-        cache = state.cache if half.refresh is None else self.curriculum.score_handed_out(state.cache, half.refresh)
+        half = self.curriculum.finish(state.buffer, restarts, outcome, jax.device_get(ended), k_antagonist)
+        if half.refresh is not None:
+            state = state.replace(cache=self.curriculum.score_handed_out(state.cache, half.refresh))
         out.update(half.metrics)
         out["lifetime/ended"] = half.evaluated
         out.update(step_metrics.buffer(half.buffer))
-        state = state.replace(lifetimes=self.learner.restart(life, half.restarts), buffer=half.buffer, cache=cache)
-        return commit(state, eta, opt_state, key, finite, half.evaluated), out
+        return state, out
 
     def transitions_per_step(self) -> int:
         """Agent env-steps per meta-step (K inner rollouts + the fresh evaluation rollout)."""

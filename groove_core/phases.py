@@ -9,12 +9,14 @@ device, the Ray engine across actors):
   curriculum phase  (buffer, antagonist cache, `Ended`, key) → (buffer, `Restarts`, …)
                     (`groove_core.curriculum.curriculum.Curriculum.phase`)
 
-Each is a jitted function (or two, with the host picking the ended rows between them) of
-explicit arguments, and every per-row draw is ``fold_in(key, global row)``: however the
+Each is one jitted function of explicit arguments, with fixed shapes (the rows that end
+are masked, not picked out on the host), and every per-row draw is ``fold_in(key, global row)``: however the
 rows are split over learners, they draw the same numbers.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -77,14 +79,16 @@ class LearnerPhase:
     rows that end; `restart` applies a `Restarts` record. Holds the static pieces and the
     jitted functions; all state is in the arguments."""
 
-    def __init__(self, env, agent, rule, meta_cfg, eval_episodes: int):
+    def __init__(self, env, agent, rule, meta_cfg, eval_episodes: int, eval_chunk: int = 1):
         self.env, self.agent, self.rule, self.meta_cfg = env, agent, rule, meta_cfg
         self.eval_episodes = eval_episodes
+        self.eval_chunk = eval_chunk
         self._advance = jax.jit(
             lambda eta, life, key, rows: lt.advance(eta, life, key, rows, env, agent, rule, meta_cfg)
         )
         self._evaluate = jax.jit(jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0)))
-        self._restart = jax.jit(lambda life, r, offset: lt.restart(life, r, offset, env, agent, rule, meta_cfg))
+        self._step = jax.jit(self.traced_step)
+        self._restart = jax.jit(self.traced_restart)
 
     def evaluate_row(self, key, row, params, level):
         """One ended lifetime at global ``row``: its final policy's return, the random
@@ -97,33 +101,68 @@ class LearnerPhase:
         optimum = optimal_return(level, self.env.table_size, self.env.table_objects)
         return final, random_policy_return(k_random, self.env, level, n), optimum
 
-    def step(self, eta, life: lt.Lifetimes, key, offset: int = 0):
-        """The learner phase on the rows ``offset … offset+B−1`` held in ``life``.
-        Returns ``(grad_sum, count, metrics [B], ended: Ended | None, life)``; the ended
-        rows keep their final agents until the next `restart`."""
+    def evaluate_ended(self, key, rows, life: lt.Lifetimes, ended):
+        """``(final, random, optimal)`` float32 [B] returns of the rows where ``ended``
+        (bool [B]), NaN elsewhere. On device, in passes of ``eval_chunk`` rows, as many as
+        the ended rows need (none when no row ended): fixed shapes, no host sync, and no
+        work for the rows that did not end. Traceable."""
+        size, chunk = ended.shape[0], self.eval_chunk
+        count = jnp.sum(ended.astype(jnp.int32))
+        # The ended rows first, then the out-of-range row `size`: it evaluates row 0 and
+        # its results are dropped.
+        order = jnp.nonzero(ended, size=-(-size // chunk) * chunk, fill_value=size)[0]
+        evaluate = jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0))
+
+        def one_pass(carry):
+            i, out = carry
+            at = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+            src = jnp.minimum(at, size - 1)
+            got = evaluate(key, rows[src], take(life.agents.params, src), take(life.levels, src))
+            return i + 1, tuple(o.at[at].set(g.astype(o.dtype), mode="drop") for o, g in zip(out, got))
+
+        nan = jnp.full(size, jnp.nan, jnp.float32)
+        return jax.lax.while_loop(lambda c: c[0] * chunk < count, one_pass, (jnp.int32(0), (nan, nan, nan)))[1]
+
+    def traced_step(self, eta, life: lt.Lifetimes, key, rows):
+        """The learner phase on the lifetimes ``life`` at global rows ``rows`` (int32 [B]):
+        ``(grad_sum, metrics [B], ended, life)``, ``ended`` an `Ended` of all B rows whose
+        ``valid`` marks the rows that ended (they keep their final agents until the next
+        restart). Traceable: `MetaTrainer` compiles it into its one call per step."""
         k_advance, k_eval = jax.random.split(key)
-        rows = offset + np.arange(life.size, dtype=np.int32)
-        grad_sum, life, metrics, ended = self._advance(eta, life, k_advance, jnp.asarray(rows))
-        idx = np.nonzero(np.asarray(ended))[0]
-        record = None
-        if idx.size:
-            padded, valid = pad_rows(idx, least=1)
-            levels = take(life.levels, padded)
-            final, rand, opt = self._evaluate(k_eval, jnp.asarray(rows[padded]), take(life.agents.params, padded), levels)
-            full = np.asarray(life.full)[padded]
-            record = Ended(
-                rows=rows[padded], valid=valid, evaluated=valid, report=valid & full,
-                level_ids=np.asarray(life.level_ids)[padded], levels=levels,
-                final_return=final, random_return=rand, optimal_return=opt,
-                pvl=np.asarray(metrics["pvl"])[padded], l1_value_loss=np.asarray(metrics["l1_value_loss"])[padded],
-            )
-        return grad_sum, life.size, metrics, record, life
+        grad_sum, life, metrics, ended = lt.advance(eta, life, k_advance, rows, self.env, self.agent, self.rule,
+                                                     self.meta_cfg)
+        final, rand, opt = self.evaluate_ended(k_eval, rows, life, ended)
+        record = Ended(
+            rows=rows, valid=ended, evaluated=ended, report=ended & life.full, level_ids=life.level_ids,
+            levels=life.levels, final_return=final, random_return=rand, optimal_return=opt,
+            pvl=metrics["pvl"], l1_value_loss=metrics["l1_value_loss"],
+        )
+        return grad_sum, metrics, record, life
+
+    def traced_restart(self, life: lt.Lifetimes, restarts: records.Restarts, offset) -> lt.Lifetimes:
+        """``life`` (rows ``offset …``) with the entries of ``restarts`` for its rows applied. Traceable."""
+        return lt.restart(life, restarts, offset, self.env, self.agent, self.rule, self.meta_cfg)
+
+    def step(self, eta, life: lt.Lifetimes, key, offset: int = 0):
+        """The learner phase on the rows ``offset … offset+B−1`` held in ``life``, in one
+        compiled call. Returns ``(grad_sum, count, metrics [B], ended: Ended | None, life)``
+        (`traced_step`'s record; None when no row ended)."""
+        rows = jnp.asarray(offset + np.arange(life.size), jnp.int32)
+        grad_sum, metrics, record, life = self._step(eta, life, key, rows)
+        return grad_sum, life.size, metrics, record if np.asarray(record.valid).any() else None, life
 
     def restart(self, life: lt.Lifetimes, restarts: records.Restarts | None, offset: int = 0) -> lt.Lifetimes:
         """``life`` with the entries of ``restarts`` for its rows applied (None: unchanged)."""
         if restarts is None:
             return life
         return self._restart(life, restarts, jnp.int32(offset))
+
+
+def eval_chunk(rows: int, ends_per_step: float) -> int:
+    """Rows a learner evaluates in one pass: the power of two at or above the rows
+    expected to end per step, at most ``rows``; a typical step then takes one pass, a
+    burst (all staggered lifetimes of one length ending together) a few."""
+    return max(1, min(rows, bucket(math.ceil(ends_per_step), least=1)))
 
 
 def sum_gradients(grad_sums: list):

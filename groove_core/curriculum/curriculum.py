@@ -2,8 +2,9 @@
 their replacements; and the antagonist returns that algorithmic regret is taken against.
 
 `Curriculum.step` is the whole half, written once for both engines: the phase (one
-jitted function of (buffer, antagonist cache, `Ended`, key) → (buffer, `Restarts`,
-outcome)), the `AntagonistRefresh` it asks for, the ended rows' metrics and their count.
+traceable function of (buffer, antagonist cache, `Ended`, key) → (buffer, `Restarts`,
+outcome), jitted alone on the Ray buffer actor, inside the whole step locally), then
+`finish`: the `AntagonistRefresh` it asks for, the ended rows' metrics and their count.
 The buffer keeps which level every current lifetime holds (``live_ids``), so the phase
 needs nothing but its arguments, and the engine that calls it (`MetaTrainer.step`, or
 the Ray buffer actor) holds no copy of levels or lifetimes.
@@ -69,7 +70,7 @@ class Curriculum:
         self.num_lifetimes = num_lifetimes
         # Live entries (stored + in flight) never exceed capacity + L, so nothing live is evicted.
         self.cache_capacity = sampler.capacity + 2 * num_lifetimes
-        self._phase = jax.jit(self._phase_impl)
+        self._phase = jax.jit(self.traced_phase)
         self._hand_out = jax.jit(self.sampler.hand_out, static_argnums=2)
         self._train = jax.jit(jax.vmap(lambda key, level: antagonist.train(key, level).final_return))
         self._reserve = jax.jit(antagonist_cache.reserve)
@@ -90,7 +91,8 @@ class Curriculum:
 
     # -- the phase --------------------------------------------------------------------------
 
-    def _phase_impl(self, buffer: BufferState, cache, ended: Ended, key):
+    def traced_phase(self, buffer: BufferState, cache, ended: Ended, key):
+        """`phase`, traceable: `MetaTrainer` compiles it into its one call per step."""
         k_sample, k_restart = jax.random.split(key)
         antagonist, count = antagonist_cache.lookup(cache, ended.level_ids)
         outcome = scores.LifetimeOutcome(
@@ -111,20 +113,33 @@ class Curriculum:
         ``count`` (seeds cached), ``replayed``, and the replay distribution's
         ``replay_effective_levels`` and ``replay_candidates`` (numpy)."""
         buffer, restarts, outcome = self._phase(buffer, cache, ended, key)
+        return buffer, restarts, self._checked(ended, outcome)
+
+    def _checked(self, ended: Ended, outcome) -> dict:
         outcome = jax.device_get(outcome)
         if self.needs_antagonist and (np.asarray(ended.report) & (outcome["count"] == 0)).any():
             raise RuntimeError("antagonist return missing for an ended lifetime's level")
-        return buffer, restarts, outcome
+        return outcome
 
     def step(self, buffer: BufferState, cache, ended: Ended | None, key, antagonist_key) -> CurriculumStep:
         """The curriculum half of a meta-step, whole: the phase on ``ended`` (None: no row
-        ends, nothing changes), the antagonist refresh it asks for (trained with
-        ``antagonist_key``; the engine plans it with `plan`, now or off the critical
-        path), the ended rows' metrics and how many were evaluated. ``cache`` needs the
-        returns of the reported levels folded in; nothing else of it is read."""
+        ends, nothing changes), then `finish`. ``cache`` needs the returns of the reported
+        levels folded in; nothing else of it is read."""
         if ended is None:
             return CurriculumStep(buffer, None, None, {}, 0)
-        buffer, restarts, outcome = self.phase(buffer, cache, ended, key)
+        buffer, restarts, outcome = self._phase(buffer, cache, ended, key)
+        return self.finish(buffer, restarts, outcome, ended, antagonist_key)
+
+    def finish(self, buffer: BufferState, restarts, outcome, ended: Ended, antagonist_key) -> CurriculumStep:
+        """The host's part of the half, after the phase (`phase`, or `traced_phase`
+        compiled into a larger call): the check that every reported level had its
+        antagonist, the antagonist refresh the hand-out asks for (trained with
+        ``antagonist_key``; the engine plans it with `plan`, now or off the critical
+        path), the ended rows' metrics and how many were evaluated. A phase in which no
+        row ended gives no restarts, no refresh and no metrics."""
+        outcome = self._checked(ended, outcome)
+        if not np.asarray(ended.valid).any():
+            return CurriculumStep(buffer, None, None, {}, 0)
         restarts = jax.device_get(restarts)
         refresh = AntagonistRefresh(antagonist_key, self.keep_ids(buffer), restarts, outcome["replayed"])
         metrics = step_metrics.ended(ended, outcome, self.needs_antagonist)

@@ -91,6 +91,11 @@ def _normalise_log_weights(log_w: jax.Array, support: jax.Array) -> jax.Array:
     return w / jnp.maximum(jnp.sum(w), 1e-30)
 
 
+def _as_slot(result):
+    state, slot = result
+    return state, jnp.asarray(slot, jnp.int32)
+
+
 def _set_where(arr: jax.Array, index: jax.Array, value, do: jax.Array) -> jax.Array:
     # Writing to slot ``capacity`` (out of range) with mode="drop" is a no-op, so a
     # conditional write stays a single fixed-shape scatter.
@@ -254,9 +259,10 @@ class LevelSampler:
 
         def _one(st, x):
             level, level_id, score, ok = x
-            new, slot = fn(st, level, score, level_id)
-            st = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, st)
-            return st, jnp.where(ok, slot, -1)
+            # A branch, not a select of two whole buffers: padding (most of a list that
+            # holds every row, of which a few ended) then costs next to nothing.
+            return jax.lax.cond(ok, lambda s: _as_slot(fn(s, level, score, level_id)),
+                                lambda s: (s, jnp.int32(-1)), st)
 
         return jax.lax.scan(_one, state, (levels, ids, scores, valid))
 

@@ -212,3 +212,60 @@ def test_any_split_of_rows_draws_what_the_whole_batch_draws(trainer, run):
     if ended_whole is not None:
         assert np.array_equal(ended_whole.rows[ended_whole.valid], ended_split.rows[ended_split.valid])
         np.testing.assert_allclose(ended_whole.final_return, ended_split.final_return, rtol=1e-5)
+
+
+def _composed_step(trainer, state):
+    """The meta-step as the Ray engine composes it, one jitted piece at a time: the
+    learner phase, its `Ended` compacted (`merge_ended`), the η update, the curriculum
+    half, the antagonists, the restarts, `commit`."""
+    from groove_core.metatrain import commit
+    from groove_core.phases import merge_ended
+
+    key, k_learn, k_curriculum, k_antagonist = trainer.step_keys(state.key)
+    grad_sum, count, _, ended, life = trainer.learner.step(state.eta, state.lifetimes, k_learn)
+    ended = merge_ended([ended])
+    eta, opt_state, _, finite = jax.jit(trainer.apply_gradient)(state.eta, state.opt_state, grad_sum, count)
+    half = trainer.curriculum.step(state.buffer, state.cache, ended, k_curriculum, k_antagonist)
+    cache = state.cache if half.refresh is None else trainer.curriculum.score_handed_out(state.cache, half.refresh)
+    state = state.replace(lifetimes=trainer.learner.restart(life, half.restarts), buffer=half.buffer, cache=cache)
+    return commit(state, eta, opt_state, key, finite, half.evaluated), half
+
+
+def test_the_one_compiled_step_equals_the_phases_composed_one_by_one(trainer, run):
+    """`MetaTrainer.step` (one compiled call over all rows, the ended ones masked) gives
+    the state and figures of the phases run one by one on the compacted ended rows, up
+    to float reordering; steps with and without ended rows both occur."""
+    states, logs = run
+    saw = set()
+    for before, after, metrics in zip(states[:-1], states[1:], logs):
+        want, half = _composed_step(trainer, before)
+        saw.add(half.evaluated > 0)
+        for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(want)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        assert metrics["lifetime/ended"] == half.evaluated
+        for name, value in half.metrics.items():
+            np.testing.assert_allclose(metrics[name], value, rtol=1e-5, equal_nan=True)
+    assert saw == {True, False}
+
+
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_evaluation_on_device_covers_exactly_the_ended_rows(trainer, run, chunk):
+    """However many rows end (none, one, more than a pass holds, all), each ended row
+    gets the returns that evaluating it alone gives and every other row NaN."""
+    from groove_core.phases import LearnerPhase, take
+
+    base = trainer.learner
+    phase = LearnerPhase(base.env, base.agent, base.rule, base.meta_cfg, base.eval_episodes, eval_chunk=chunk)
+    evaluate = jax.jit(phase.evaluate_ended)
+    life, key = run[0][2].lifetimes, jax.random.PRNGKey(5)
+    rows = jnp.arange(life.size, dtype=jnp.int32)
+    for mask in ([0, 0, 0, 0], [0, 0, 1, 0], [1, 0, 1, 1], [1, 1, 1, 1]):
+        mask = np.asarray(mask, bool)
+        got = [np.asarray(x) for x in evaluate(key, rows, life, jnp.asarray(mask))]
+        idx = np.nonzero(mask)[0]
+        for g in got:
+            assert np.isnan(g[~mask]).all() and np.isfinite(g[mask]).all()
+        if idx.size:
+            want = base._evaluate(key, rows[idx], take(life.agents.params, idx), take(life.levels, idx))
+            for g, w in zip(got, want):
+                np.testing.assert_allclose(g[idx], np.asarray(w), rtol=1e-5, atol=1e-6)
