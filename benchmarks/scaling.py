@@ -4,8 +4,9 @@
                                  [--per-learner 16] [--steps 16] [--warmup 8]
                                  [--scorers 1] [-o KEY=VALUE ...]
 
-For each N a `RayEngine` of N learners × ``--per-learner`` lifetimes (data-parallel, as
-``--num-learners``: the work grows with N) runs ``--warmup`` meta-steps (compilation)
+For each N the run `groove train` assembles (`services.training.run.TrainingRun`, no
+tracker), with a `RayEngine` of N learners × ``--per-learner`` lifetimes (data-parallel,
+as ``--num-learners``: the work grows with N), runs ``--warmup`` meta-steps (compilation)
 and then ``--steps`` timed ones, each followed by what `Coordinator.run` does with a
 step's metrics (the logging window and a queue put to the tracker). On a machine with
 fewer cores than learners the learners get fractional CPUs and share the cores.
@@ -42,6 +43,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import shutil
 import sys
 import tempfile
 import time
@@ -54,10 +56,9 @@ from env_throughput import emit  # noqa: E402
 
 
 def measure(n: int, args) -> None:
-    from groove_core.metatrain import trainer_for
     from services.config import job as config
     from services.training.coordinator import _Window
-    from services.training.ray_engine import RayEngine
+    from services.training.run import TrainingRun
 
     job = config.resolve(
         args.preset,
@@ -66,12 +67,16 @@ def measure(n: int, args) -> None:
             f"lifetimes_per_learner={args.per_learner}",
             f"num_lifetimes={n * args.per_learner}",
             f"num_scorers={args.scorers}",
+            "learner_backend=ray",  # Ray learners at N = 1 too, as `--num-learners` gives from 2
         ],
         flags={"num_learners": n},
     )
-    engine = RayEngine(job)
+    # The run `groove train` assembles, without a tracker; its checkpoints go to a scratch directory.
+    scratch = Path(tempfile.mkdtemp(prefix="groove-scaling-ckpt-", dir="/tmp"))
+    run = TrainingRun.assemble(job, scratch)
+    engine = run.engine
     try:
-        engine.start(trainer_for(job.global_core()).init())
+        run.start(resume=False)
         for _ in range(args.warmup):
             engine.step()
         window = _Window(engine.trainer.transitions_per_step())
@@ -91,7 +96,8 @@ def measure(n: int, args) -> None:
         waits = stats1["scorer/waits"] - stats0["scorer/waits"]
         wait_s = stats1["scorer/wait_s"] - stats0["scorer/wait_s"]
     finally:
-        engine.close()
+        run.close()
+        shutil.rmtree(scratch, ignore_errors=True)
     total = float(np.sum(step_s))
     cfg = {
         "learners": n,

@@ -191,8 +191,7 @@ def run(args) -> int:
 def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
     from services import checkpoints, tracking
     from services.config import job as config
-    from services.runtime.devices import device_names
-    from services.training.coordinator import Coordinator
+    from services.training.run import TrainingRun
 
     job = plan.job
     logged = None
@@ -251,7 +250,6 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
         for name in ("config.yaml", "checkpoints.txt"):
             tracker.log_artifact(artifacts / name)
         setup_jax_cache()
-        checkpointer = checkpoints.Checkpointer(ckpt_dir, max_to_keep=job.checkpoints_to_keep, writer=True)
         meta = {
             "config": config.to_dict(job),
             "run_id": run_id,
@@ -259,46 +257,37 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             "experiment": job.experiment,
             "preset": plan.preset,
         }
-        engine = None
-        if config.use_ray_learners(job, use_gpu):
-            from services.training.ray_engine import RayEngine
-
-            engine = RayEngine(job, use_gpu)
-            _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")
-        _record_devices(client, run_id, engine.learner_devices() if engine is not None else [device_names()])
-        registrar = None
-        if job.registry_model:
-            from services.tracking.registry import RunRegistrar
-
-            registrar = RunRegistrar(client, uri, run_id, job.registry_model, artifacts, artifacts / "config.yaml",
-                                     validated=validated_steps(checkpointer.validation, job.metatest_levels,
-                                                               job.metatest_seeds),
-                                     flush=lambda: tracker.flush(timeout=10.0))
-        if job.metatest_every:
-            from services.training.periodic_metatest import PeriodicMetatest
-
-            hook = PeriodicMetatest(job, tracker, validation=checkpointer.validation, artifact_dir=artifacts,
-                                    on_new_best=_best_registrar(registrar, job.lpg))
-            _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
-        coord = Coordinator(job, checkpointer, tracker, meta, artifacts, engine=engine, metatest_hook=hook)
+        training = TrainingRun.assemble(job, ckpt_dir, use_gpu=use_gpu, tracker=tracker, checkpoint_meta=meta,
+                                        artifact_dir=artifacts)
         try:
+            if training.uses_ray_learners:
+                _say(f"groove train: {job.num_learners} Ray learners x {job.per_learner} lifetimes")
+            _record_devices(client, run_id, training.learner_devices())
+            registrar = None
+            if job.registry_model:
+                from services.tracking.registry import RunRegistrar
+
+                validated = validated_steps(training.checkpointer.validation, job.metatest_levels, job.metatest_seeds)
+                registrar = RunRegistrar(client, uri, run_id, job.registry_model, artifacts, artifacts / "config.yaml",
+                                         validated=validated, flush=lambda: tracker.flush(timeout=10.0))
+            hook = training.validation
+            if hook is not None:
+                hook.on_new_best = _best_registrar(registrar, job.lpg)
+                _say(f"groove train: validation meta-test at step 0 and every {job.metatest_every} meta-steps")
             with warnings.catch_warnings():
                 warnings.simplefilter("always", checkpoints.CheckpointWarning)
                 warnings.showwarning = show_warning
+                start = training.start(resume=plan.resume_meta is not None)
                 if plan.resume_meta is not None:
-                    start = coord.start_from_checkpoint()
-                    _say(f"groove train: resumed at meta-step {start}{_faults_so_far(coord.engine.fault_counts())}")
-                else:
-                    start = coord.start_fresh()
+                    _say(f"groove train: resumed at meta-step {start}{_faults_so_far(training.engine.fault_counts())}")
                 bar = MetaTrainProgress(job.max_steps, start)
                 try:
-                    stopped = coord.run(stop, on_step=bar.update)
+                    stopped = training.run(stop, on_step=bar.update)
                 finally:
                     bar.close()
         finally:
-            coord.engine.close()
-        checkpointer.close()
-        step = coord.engine.step_count
+            training.close()
+        step = training.step
         if stopped:
             status, code = "KILLED", 130
             _say(f"groove train: stopped at meta-step {step}; checkpoint written. Continue with --resume {run_id}")
