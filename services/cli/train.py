@@ -91,15 +91,21 @@ class _Plan:
 
 
 def _plan(args) -> _Plan:
-    from services import checkpoints
-    from services.config import job as config
+    from services.config import layers, schema
     from services.config import typed as typed_config
 
     if args.resume is None:
-        job = config.resolve(args.preset, args.config, args.overrides, _flags(args))
+        data = layers.job_data(args.preset, args.config, args.overrides, _flags(args))
+        schema.check(data)  # unknown keys and mistyped values, refused before JAX is imported
+        from services.config import job as config
+
+        job = config.from_dict(data)
         if args.checkpoint_dir is not None:
             _check_fresh_dir(Path(args.checkpoint_dir))
         return _Plan(job, args.preset or DEFAULT_PRESET)
+
+    from services import checkpoints
+    from services.config import job as config
 
     if args.preset is not None or args.config is not None:
         raise UsageError("--resume continues a run with its own config; drop --preset/--config (use -o for run length)")

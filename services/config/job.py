@@ -6,8 +6,10 @@ A job's config is built in layers, each a nested dict merged over the one before
                              <  ``--config FILE``  <  ``-o key=value`` overrides
                              <  the dedicated flags (``--num-learners``, ``--max-steps`` …)
 
-and then validated as a whole, before Ray, MLflow or JAX do anything: an unknown key, a
-wrongly typed value or an impossible value is a `UsageError` naming the key (exit 2).
+(`services.config.layers`) and then validated as a whole, before Ray, MLflow or JAX do
+anything: an unknown key, a wrongly typed value or an impossible value is a `UsageError`
+naming the key (exit 2). `groove train` checks keys and types against
+`services.config.schema` first, before this module (and with it JAX) is imported.
 The core's own checks (``LevelDistribution.validate``, ``LevelSampler.__post_init__``)
 are run too and their ValueErrors re-raised as UsageErrors naming the section.
 
@@ -24,14 +26,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from groove_core.metatrain import MetaTrainConfig
+from services.config import layers
 from services.config import typed as typed_config
+from services.config.layers import file_dict, preset_dict  # noqa: F401  (re-exported)
 from services.config.presets import DEFAULT_PRESET, PRESETS  # noqa: F401  (re-exported)
 from services.runtime.errors import UsageError
 
@@ -112,41 +115,7 @@ RESUMABLE_FIELDS = (
 )
 
 
-# -- loading ---------------------------------------------------------------------------
-
-
-def preset_dict(name: str) -> dict:
-    """The raw dict of a preset file in ``services/config/presets/``."""
-    if name not in PRESETS:
-        raise UsageError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    text = resources.files("services").joinpath("config", "presets", f"{name}.yaml").read_text()
-    return _mapping(yaml.safe_load(text), f"preset {name}")
-
-
-def file_dict(path: str | Path) -> dict:
-    """The raw dict of a ``--config FILE``."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise UsageError(f"--config {path}: no such file") from None
-    except OSError as e:
-        raise UsageError(f"--config {path}: {e.strerror or e}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        line = getattr(getattr(e, "problem_mark", None), "line", None)
-        where = f" (line {line + 1})" if line is not None else ""
-        raise UsageError(f"--config {path}: not valid YAML{where}") from None
-    return _mapping(data, f"--config {path}")
-
-
-def _mapping(data: Any, what: str) -> dict:
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise UsageError(f"{what}: expected a mapping of config keys at the top level")
-    return data
+# -- loading: the layers, JAX-free, are `services.config.layers` ---------------------------
 
 
 def resolve(
@@ -156,15 +125,7 @@ def resolve(
     flags: dict[str, Any] | None = None,
 ) -> TrainJobConfig:
     """Build and validate a job config from its layers (see the module docstring)."""
-    data = preset_dict(preset or DEFAULT_PRESET)
-    if config_file is not None:
-        data = typed_config.merge(data, file_dict(config_file))
-    for o in overrides:
-        typed_config.apply_override(data, o)
-    for key, value in (flags or {}).items():
-        if value is not None:
-            data[key] = value
-    return from_dict(data)
+    return from_dict(layers.job_data(preset, config_file, overrides, flags))
 
 
 def from_dict(data: dict) -> TrainJobConfig:

@@ -7,6 +7,7 @@ every unknown key and every wrongly typed value is rejected before any work star
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import types
 import typing
 from typing import Any
@@ -26,7 +27,7 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp, key: str):
+def coerce(value: Any, tp, key: str):
     """``value`` as type ``tp`` or a UsageError naming ``key``."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
@@ -41,7 +42,7 @@ def _coerce(value: Any, tp, key: str):
             if arg is type(None):
                 continue
             try:
-                return _coerce(value, arg, key)
+                return coerce(value, arg, key)
             except UsageError:
                 pass
         raise UsageError(f"config key {key!r}: {value!r} is not one of {', '.join(map(_type_name, args))}")
@@ -50,10 +51,10 @@ def _coerce(value: Any, tp, key: str):
         if not isinstance(value, (list, tuple)):
             raise UsageError(f"config key {key!r} must be a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], key) for v in value)
+            return tuple(coerce(v, args[0], key) for v in value)
         if len(value) != len(args):
             raise UsageError(f"config key {key!r} must have {len(args)} entries, got {len(value)}")
-        return tuple(_coerce(v, a, key) for v, a in zip(value, args))
+        return tuple(coerce(v, a, key) for v, a in zip(value, args))
     if origin is typing.Literal:
         choices = typing.get_args(tp)
         if value not in choices:
@@ -82,20 +83,24 @@ def build(cls, data: dict, prefix: str = ""):
     """An instance of dataclass ``cls`` from ``data``; missing keys take their defaults."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    refuse_unknown(data, fields, prefix)
+    kwargs = {name: coerce(data[name], hints[name], prefix + name) for name in data}
+    return cls(**kwargs)
+
+
+def refuse_unknown(data: dict, fields, prefix: str = "") -> None:
+    """A UsageError for the first key of ``data`` not among ``fields`` (names), with the
+    key it was renamed to or the nearest names."""
     unknown = sorted(set(data) - set(fields))
     if unknown:
         key = prefix + unknown[0]
         if key in RENAMED:
             raise UsageError(f"config key {key!r} was replaced by {RENAMED[key]}")
         raise UsageError(f"unknown config key {key!r}{_did_you_mean(unknown[0], fields, prefix)}")
-    kwargs = {name: _coerce(data[name], hints[name], prefix + name) for name in data}
-    return cls(**kwargs)
 
 
 def _did_you_mean(name: str, fields, prefix: str) -> str:
     """``"; did you mean 'prefix.close'?"`` for the nearest field names, or ``""``."""
-    import difflib
-
     close = difflib.get_close_matches(name, list(fields), n=2, cutoff=0.6)
     if not close:
         return ""

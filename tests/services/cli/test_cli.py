@@ -87,3 +87,14 @@ def test_a_mistyped_command_gets_one_line_with_a_suggestion(capsys):
     assert line.startswith("groove: error: metatest: argument --suite") and line.endswith("did you mean 'minatar'?")
     code, _, err = run_cli(capsys, "zzzz")  # nothing near: no guess
     assert "did you mean" not in one_line_error(err)
+
+
+def test_a_mistyped_config_key_is_refused_before_jax_is_imported():
+    """`groove train -o nosuchkey=1`: exit 2, one line with the suggestion, and JAX never
+    imported (its import is most of the seconds such a refusal used to take)."""
+    probe = ("import sys; from services.cli import main; code = main(['train', '-o', 'curriculum.replay_prbo=1']); "
+             "print('jax' in sys.modules, code)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["False", "2"], out.stdout + out.stderr
+    assert out.stderr.strip() == ("groove: error: unknown config key 'curriculum.replay_prbo'; "
+                                  "did you mean 'curriculum.replay_prob'?")

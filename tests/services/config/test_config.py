@@ -200,3 +200,33 @@ def test_learner_backend():
     split = config.resolve("smoke", overrides=["lifetimes_per_learner=2"], flags={"num_learners": 2})
     assert split.core().num_lifetimes == 2 and split.global_core().num_lifetimes == 4
     assert split.global_core() == smoke.core()
+
+
+def test_the_schema_file_is_the_dataclasses_schema():
+    """`schema.json` is what the dataclasses say; regenerate with `python -m services.config.schema`."""
+    from services.config import schema
+
+    assert schema.load() == schema.schema_of(config.TrainJobConfig)
+
+
+@pytest.mark.parametrize("override", [
+    "nosuchkey=1", "curriculum.replay_prbo=0.3", "meta.num_envs=abc", "meta=3", "levels.lifetime_range=[1, 2, 3]",
+    "curriculum.min_fill=yes", "levels.max_walls=4",
+])
+def test_the_schema_refuses_what_building_the_dataclasses_refuses(override):
+    """The JAX-free check gives the same one-line error as the full build, for each kind of mistake."""
+    from services.config import layers, schema
+
+    data = layers.job_data(None, None, [override])
+    with pytest.raises(UsageError) as fast:
+        schema.check(data)
+    with pytest.raises(UsageError) as full:
+        config.from_dict(data)
+    assert str(fast.value) == str(full.value)
+
+
+def test_the_schema_passes_every_preset():
+    from services.config import layers, schema
+
+    for name in config.PRESETS:
+        schema.check(layers.job_data(name))
