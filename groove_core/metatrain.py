@@ -45,6 +45,7 @@ from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
 from groove_core.phases import LearnerPhase, eval_chunk
 from groove_core.rules.a2c import A2C
+from groove_core.rules.ppo import PPO
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,8 +254,6 @@ def _antagonist_rule(algo: str):
     if algo == "a2c":
         return A2C()
     if algo == "ppo":
-        from groove_core.rules.ppo import PPO
-
         return PPO()
     raise ValueError(f"unknown antagonist {algo!r}; choose a2c or ppo")
 

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from groove_core.metatrain import trainer_for
 from services.runtime import disk
 from services.runtime.errors import RuntimeFailure
 from services.retention import Validation
@@ -69,8 +70,6 @@ def abstract_state(job):
     """The `MetaTrainState` structure (shapes, dtypes) of a run of ``job`` (a
     `TrainJobConfig`), computing nothing: all N·B lifetimes, whatever the number of
     learners. Training, resuming, meta-testing and exporting η all restore with it."""
-    from groove_core.metatrain import trainer_for
-
     return trainer_for(job.global_core()).abstract_state()
 
 

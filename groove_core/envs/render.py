@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from xml.sax.saxutils import escape
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -158,8 +159,6 @@ def _rgb(colour) -> str:
 
 
 def _to_svg(size, shapes) -> str:
-    from xml.sax.saxutils import escape
-
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{size[0]}" height="{size[1]}" '
            f'viewBox="0 0 {size[0]} {size[1]}" font-family="DejaVu Sans, sans-serif">',
            f'<rect width="100%" height="100%" fill="{_rgb(_BG)}"/>']

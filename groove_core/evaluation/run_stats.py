@@ -21,6 +21,7 @@ import math
 import warnings
 
 import numpy as np
+from arch.bootstrap import IIDBootstrap, IndependentSamplesBootstrap
 from scipy import stats as sps
 
 THRESHOLD = 0.75  # "under 75 % of A2C", the paper's failure line
@@ -82,8 +83,6 @@ def _bootstrap(*data, fn, reps: int, seed: int, ci: float) -> list[float] | None
     """Percentile interval of ``fn`` over resamples of the rows of each array in ``data``
     (one array: `IIDBootstrap`; two: `IndependentSamplesBootstrap`, each resampled on its
     own). Resamples where ``fn`` is undefined (NaN) are left out; None when all are."""
-    from arch.bootstrap import IIDBootstrap, IndependentSamplesBootstrap
-
     cls = IIDBootstrap if len(data) == 1 else IndependentSamplesBootstrap
     bs = cls(*data, seed=np.random.default_rng(seed))
     draws = bs.apply(lambda *x: np.atleast_1d(fn(*x)), reps=reps)[:, 0]

@@ -11,6 +11,7 @@ import numpy as np
 from groove_core.evaluation import suites
 from groove_core.evaluation.suites import Baseline, Budget, EnvOutcome
 from services.metatest.baseline_cache import BaselineCache, as_array, baseline_key
+from services.runtime.jax_cache import setup_jax_cache
 
 AGGREGATE_KEYS = ("iqm", "iqm_ci", "mean", "mean_ci", "median", "optimality_gap", "optimality_gap_ci")
 DEFAULT_GPU_FRACTION = 0.25
@@ -56,8 +57,6 @@ def run_task(task: Task, eta) -> EnvOutcome:
 
 
 def ray_task_body(task: Task, eta) -> EnvOutcome:
-    from services.runtime.jax_cache import setup_jax_cache
-
     setup_jax_cache()  # a Ray worker process: the driver's cache, unless its env names one
     return run_task(task, eta)
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from groove_core.evaluation import stats, suites
+from groove_core.envs.atari_scores import reference_scores
 from groove_core.evaluation.suites import Baseline, EnvOutcome
 from services.metatest.baseline_cache import as_array
 from services.metatest.plan import AGGREGATE_KEYS, PROFILE_TAUS, SuiteRequest
@@ -138,8 +139,6 @@ def format_table(result: dict) -> str:
         if a2c:
             ref = e.get("a2c_return")
         else:
-            from groove_core.envs.atari_scores import reference_scores
-
             ref = reference_scores()[name].random
         norm = as_array(e["normalized"])
         score = float(np.mean(norm)) if np.all(np.isfinite(norm)) else None

@@ -2,6 +2,7 @@
 
 import os
 import re
+import traceback
 from pathlib import Path
 
 
@@ -35,8 +36,6 @@ def logged_failure(what: str, error: BaseException, log: Path) -> RuntimeFailure
     """A one-line RuntimeFailure for an unexpected ``error`` while ``what`` ran, with the
     traceback being handled written to ``log`` (the line says where). Call it inside the
     ``except`` block and raise what it returns ``from None``."""
-    import traceback
-
     try:
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(traceback.format_exc())

@@ -6,6 +6,8 @@ experiment, the run's creation and reopening, and the source tags the UI shows.
 
 from __future__ import annotations
 
+import getpass
+import logging
 import os
 import re
 import socket
@@ -13,6 +15,7 @@ import subprocess
 import urllib.parse
 from pathlib import Path
 
+from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, one_line
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
@@ -65,15 +68,11 @@ def git_state(start: Path | None = None) -> dict[str, str]:
 def connect(uri: str):
     """An `MlflowClient` for ``uri`` that has answered once; RuntimeFailure otherwise, in one
     whole line that names the URI and the cause."""
-    import logging
-
     from mlflow import MlflowClient
 
     # The sqlite store logs its table creation at INFO; keep the CLI's stderr for us.
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     logging.getLogger("alembic").setLevel(logging.WARNING)
-    from services.runtime import paths
-
     db = paths.sqlite_path(uri)
     if db is not None and not db.parent.is_dir():
         raise RuntimeFailure(f"MLflow tracking URI {uri}: directory {db.parent} does not exist")
@@ -155,8 +154,6 @@ def experiment_id(client, name: str, artifact_location: str | None = None) -> st
 def source_tags(git: dict[str, str], entry: str = "groove train") -> dict[str, str]:
     """What the UI's "Source" shows: the entry point, the kind of run, the user, and the
     checkout (`git_state`: commit, branch, and whether it had uncommitted changes)."""
-    import getpass
-
     # RAY_JOB_CONFIG_JSON_ENV_VAR is set in a `ray job submit` driver.
     kind = "JOB" if os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") else "LOCAL"
     tags = {"mlflow.source.name": entry, "mlflow.source.type": kind}

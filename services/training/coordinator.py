@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from groove_core.metatrain import MetaTrainer, MetaTrainState, trainer_for
+from groove_core.envs.render import render_level
 from services import checkpoints
 from services.config.job import TrainJobConfig
 from services.runtime import disk
@@ -219,8 +220,6 @@ def top_levels(state: MetaTrainState, k: int):
 
 def render_top_levels(state: MetaTrainState, k: int, directory: Path) -> Path | None:
     """Pictures (PNG and SVG) of the buffer's highest-score levels in ``directory``; None when it is empty."""
-    from groove_core.envs.render import render_level
-
     levels = top_levels(state, k)
     if not levels:
         return None

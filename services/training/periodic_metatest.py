@@ -24,6 +24,7 @@ import jax
 
 from groove_core.evaluation.suites import Budget, validation_name
 from services import metatest
+from services.metatest import figures, write_json
 from services.metatest.baseline_cache import BaselineCache
 
 
@@ -98,8 +99,6 @@ class PeriodicMetatest:
     def _write_artifacts(self, step: int, result: dict) -> list[Path]:
         """This meta-test's result as JSON, and the validation IQM over the steps so far
         (with its 95 % CI band) as a figure."""
-        from services.metatest import figures, write_json
-
         self.artifact_dir.mkdir(parents=True, exist_ok=True)
         out = self.artifact_dir / f"step_{step:06d}.json"
         write_json(out, result)
