@@ -43,7 +43,7 @@ def ended(ended, outcome: dict, has_antagonist: bool) -> dict:
         "buffer/replay_candidates": int(outcome["replay_candidates"]),
     }
     if has_antagonist:
-        norm = a2c_normalized(final[rep], ant[rep], rand[rep])
+        norm = a2c_normalized(final[rep], ant[rep], rand[rep], np.asarray(ended.optimal_return)[rep])
         out["lifetime/a2c_return"] = _nanmean(ant, rep)
         out["lifetime/a2c_normalized_return"] = float(np.nanmean(norm)) if np.isfinite(norm).any() else float("nan")
         out["lifetime/regret"] = _nanmean(ant - final, rep)

@@ -65,6 +65,6 @@ def evaluate(rule, meta_params, levels, num_seeds: int, seed: int, max_updates: 
         "random_returns": random_returns,
         "a2c_returns": a2c_returns,
         "normalized": normalized,
-        "a2c_beats_random": (a2c_mean - rand_mean) > 1e-6,
+        "a2c_beats_random": stats.a2c_normalisable(a2c_mean, rand_mean),
         "aggregate": stats.aggregate(normalized),
     }

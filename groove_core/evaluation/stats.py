@@ -42,20 +42,40 @@ def _seeded_global_rng(seed: int):
         np.random.set_state(saved)
 
 
-def a2c_normalized(returns, a2c_return, random_return, min_gap: float = 1e-6):
-    """(R − R_random) / (R_A2C − R_random), NaN where A2C does not beat random.
+# A level is A2C-normalisable when A2C beats the random policy by more than this share of
+# the random-to-optimal gap (where the optimum V* is known, as on Grid-World; else by more
+# than `MIN_GAP`). Below it the denominator is noise: a level where A2C barely moved off
+# random (0.000 against −0.008 on `sparse@4`, whose optimum is 1) turned a return under
+# random's into a score of −4 that set a figure's axis, while a level with A2C at exactly
+# random's was dropped. One rule, here, for training's metric, validation, `groove
+# metatest` and every experiment that scores through them.
+MIN_A2C_SHARE = 0.05
+MIN_GAP = 1e-6
 
-    Broadcasts; levels where A2C fails to beat the random policy cannot be normalised
-    against it, so they are reported (NaN here) and left out of aggregates by the caller.
+
+def a2c_normalisable(a2c_return, random_return, optimal_return=None):
+    """Where (R − R_random) / (R_A2C − R_random) is defined (see `MIN_A2C_SHARE`). Broadcasts."""
+    a2c_return, random_return = np.asarray(a2c_return, np.float64), np.asarray(random_return, np.float64)
+    need = MIN_GAP
+    if optimal_return is not None:
+        span = np.asarray(optimal_return, np.float64) - random_return
+        need = np.maximum(MIN_GAP, MIN_A2C_SHARE * np.where(np.isfinite(span), span, 0.0))
+    return (a2c_return - random_return) > need
+
+
+def a2c_normalized(returns, a2c_return, random_return, optimal_return=None):
+    """(R − R_random) / (R_A2C − R_random), NaN where the level is not `a2c_normalisable`.
+
+    Broadcasts; ``optimal_return`` (V*, where known) sets the margin A2C must beat random
+    by. Levels NaN here are reported and left out of aggregates by the caller.
     """
     returns, a2c_return, random_return = (np.asarray(x, np.float64) for x in (returns, a2c_return, random_return))
-    gap = a2c_return - random_return
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = (returns - random_return) / gap
-    return np.where(gap > min_gap, out, np.nan)
+        out = (returns - random_return) / (a2c_return - random_return)
+    return np.where(a2c_normalisable(a2c_return, random_return, optimal_return), out, np.nan)
 
 
-def optimal_normalized(returns, optimal_return, random_return, min_gap: float = 1e-6):
+def optimal_normalized(returns, optimal_return, random_return, min_gap: float = MIN_GAP):
     """(R − R_random) / (V* − R_random), V* the level's DP optimum: 1 is optimal, 0 is
     random. Needs no antagonist, so a level where A2C barely beats random does not blow up;
     NaN only where the optimum itself does not beat random (nothing to learn)."""

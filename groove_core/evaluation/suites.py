@@ -328,16 +328,18 @@ class Baseline:
     random_return: float
 
 
-def normalize(suite: str, env_name: str, returns, baseline: Baseline | None = None) -> np.ndarray:
-    """Scores of ``returns`` [S]: A2C-normalised (Grid-World, MinAtar; NaN where A2C does
-    not beat random) or human-normalised (Atari)."""
+def normalize(suite: str, env_name: str, returns, baseline: Baseline | None = None,
+              optimal: float | None = None) -> np.ndarray:
+    """Scores of ``returns`` [S]: A2C-normalised (Grid-World, MinAtar; NaN where the level
+    is not `stats.a2c_normalisable`, given its V* ``optimal`` where known) or
+    human-normalised (Atari)."""
     if get_suite(suite).normalizer == "human":
         from groove_core.envs.atari_scores import human_normalized
 
         return np.asarray(human_normalized(env_name, returns), np.float64)
     if baseline is None:
         raise ValueError(f"{suite} scores need an A2C baseline for {env_name!r}")
-    return stats.a2c_normalized(returns, baseline.a2c_return, baseline.random_return)
+    return stats.a2c_normalized(returns, baseline.a2c_return, baseline.random_return, optimal)
 
 
 _optimal_return = jax.jit(optimal.optimal_return, static_argnums=(1, 2))

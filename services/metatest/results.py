@@ -32,13 +32,14 @@ def suite_result(req: SuiteRequest, outcomes: dict[str, EnvOutcome], baselines: 
     """The JSON of one suite: per environment the seeds' returns, normalised scores and the
     mean learning curve; the aggregate (IQM, mean, median, optimality gap, 95 % stratified
     bootstrap CIs over seeds and environments). Environments that cannot be normalised
-    (A2C not better than random) are listed in ``dropped_envs`` and left out of it."""
+    (`stats.a2c_normalisable`) are listed in ``dropped_envs`` and left out of it."""
     spec = suites.get_suite(req.suite)
     envs, scores = {}, {}
     for name in req.envs:
         o = outcomes[name]
         b = baselines.get(name)
-        norm = suites.normalize(req.suite, name, o.returns, b)
+        v_star = suites.optimal_return(name, req.level_dist) if req.suite == "gridworld" else None
+        norm = suites.normalize(req.suite, name, o.returns, b, v_star)
         scores[name] = norm
         points = o.curves.shape[1]
         entry = {
@@ -50,7 +51,6 @@ def suite_result(req: SuiteRequest, outcomes: dict[str, EnvOutcome], baselines: 
         }
         if b is not None:
             entry["a2c_return"], entry["random_return"] = b.a2c_return, b.random_return
-        v_star = suites.optimal_return(name, req.level_dist) if req.suite == "gridworld" else None
         if v_star is not None:
             # The antagonist-free normalisation beside A2C's: (R − R_random) / (V* − R_random).
             entry["optimal_return"] = v_star
