@@ -10,8 +10,8 @@ device, the Ray engine across actors):
                     (`groove_core.curriculum.curriculum.Curriculum.phase`)
 
 Each is one jitted function of explicit arguments, with fixed shapes (the rows that end
-are masked, not picked out on the host), and every per-row draw is ``fold_in(key, global row)``: however the
-rows are split over learners, they draw the same numbers.
+are masked, not picked out on the host), and every per-row draw is ``fold_in(key,
+global row)``: however the rows are split over learners, they draw the same numbers.
 """
 
 from __future__ import annotations

@@ -1,5 +1,9 @@
 """Joining Ray: the reachability check, the loopback-only embedded cluster, the token line,
-and what every actor process of a run shares with its driver."""
+and what every actor process of a run shares with its driver.
+
+Ray and JAX are imported in the functions that start them: `groove train` imports this
+module at start-up, so a refused argument stays quick, and Ray must be imported only after
+`loopback_ray` has set the environment its servers read."""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""The persistent JAX compilation cache every groove process (and its Ray actors) shares."""
+"""The persistent JAX compilation cache every groove process (and its Ray actors) shares.
+
+JAX is imported in `setup_jax_cache`, not here: `groove train` imports this module at
+start-up, before it knows it will train (`benchmarks/cli_latency.py`)."""
 
 from __future__ import annotations
 
