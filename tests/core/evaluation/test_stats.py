@@ -46,7 +46,8 @@ def test_a_level_where_a2c_barely_beats_random_is_not_normalised():
     A2C learns is scored as before, and without V* only A2C at random's level is dropped."""
     from groove_core.evaluation.stats import MIN_A2C_SHARE, a2c_normalisable
 
-    returns, a2c, rand, v_star = [-0.04, 0.2, 0.5, 0.5], [0.0, 0.192, 0.5, 0.5], [-0.008, 0.16, 0.0, 0.0], [1.0, 0.9, 1.0, 1.0]
+    returns, a2c = [-0.04, 0.2, 0.5, 0.5], [0.0, 0.192, 0.5, 0.5]
+    rand, v_star = [-0.008, 0.16, 0.0, 0.0], [1.0, 0.9, 1.0, 1.0]
     out = a2c_normalized(returns, a2c, rand, v_star)
     assert np.isnan(out[:2]).all()
     np.testing.assert_allclose(out[2:], [1.0, 1.0])
