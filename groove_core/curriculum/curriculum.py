@@ -117,8 +117,11 @@ class Curriculum:
 
     def _checked(self, ended: Ended, outcome) -> dict:
         outcome = jax.device_get(outcome)
-        if self.needs_antagonist and (np.asarray(ended.report) & (outcome["count"] == 0)).any():
-            raise RuntimeError("antagonist return missing for an ended lifetime's level")
+        missing = np.asarray(ended.report) & (outcome["count"] == 0)
+        if self.needs_antagonist and missing.any():
+            raise RuntimeError(f"antagonist return missing for the levels of ended lifetimes: ids "
+                               f"{np.asarray(ended.level_ids)[missing].tolist()} at rows "
+                               f"{np.asarray(ended.rows)[missing].tolist()}")
         return outcome
 
     def step(self, buffer: BufferState, cache, ended: Ended | None, key, antagonist_key) -> CurriculumStep:
