@@ -15,9 +15,9 @@ One meta-step (`MetaTrainer.step`):
   4. the rows restart on their new levels (`LearnerPhase.restart`).
 Locally, 1–4 are one compiled call (`MetaTrainer.traced_step`) over fixed shapes, the
 ended rows masked; the antagonists of handed-out levels, whose work depends on how many
-there are, follow it. The Ray engine composes the same functions across actors. All randomness comes from keys
-in `MetaTrainState`, so a run is a function of its seed and resuming from a saved state
-continues it exactly.
+there are, follow it. The Ray engine composes the same functions across actors. All
+randomness comes from keys in `MetaTrainState`, so a run is a function of its seed and
+resuming from a saved state continues it exactly.
 """
 
 from __future__ import annotations
