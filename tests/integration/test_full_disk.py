@@ -23,7 +23,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import jax
@@ -36,6 +35,8 @@ from services.runtime import disk
 from services.runtime import paths
 from services.checkpoints import Checkpointer
 from services.cli import main
+
+from loud_skip import skip_loudly
 
 EVERY = 2  # checkpoint_every
 FILL_AFTER = 4  # the disk fills once this step's checkpoint is complete
@@ -53,11 +54,7 @@ def small_disk(tmp_path):
     except (OSError, subprocess.SubprocessError) as e:
         refused = str(e)
     if refused:
-        msg = (f"FULL-DISK TEST NOT RUN: mounting a tmpfs was refused ({refused}); "
-               "it needs root or CAP_SYS_ADMIN")
-        print(f"\n*** {msg} ***", file=sys.stderr)
-        warnings.warn(msg)
-        pytest.skip(msg)
+        skip_loudly("FULL-DISK TEST", f"mounting a tmpfs was refused ({refused}); it needs root or CAP_SYS_ADMIN")
     try:
         yield mnt
     finally:

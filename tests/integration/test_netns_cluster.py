@@ -16,10 +16,11 @@ import subprocess
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import pytest
+
+from loud_skip import skip_loudly
 
 ROOT = Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("netns_cluster", ROOT / "deploy" / "ray" / "netns_cluster.py")
@@ -30,15 +31,6 @@ _spec.loader.exec_module(netns_cluster)
 # tens of seconds): the cut tests then take seconds, not minutes.
 FAST_HEALTH_CHECK = {"RAY_health_check_period_ms": "1000", "RAY_health_check_timeout_ms": "1000",
                      "RAY_health_check_failure_threshold": "5"}
-
-
-def skip_loudly(what: str, why: str | None) -> None:
-    """Skip, with a line on stderr and a warning, when ``why`` says these tests cannot run here."""
-    if why:
-        msg = f"{what} NOT RUN: {why}"
-        print(f"\n*** {msg} ***", file=sys.stderr)
-        warnings.warn(msg)
-        pytest.skip(msg)
 
 
 @pytest.fixture(scope="module")
