@@ -26,6 +26,8 @@ meta-step, meta-training seed, method), for reports only.
 
 Tabular agents (discrete observations) use the rule as meta-trained (SGD); networks use
 Adam 5e-4 on every head, as the paper's MinAtar and Atari agents do (`suites.rule_for`).
+
+gymnasium is imported by the functions that step it, so that `load_eta` works without it.
 """
 
 from __future__ import annotations
@@ -41,7 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from groove_core.agents.networks import MLPAgent, TabularAgent, make_agent
 from groove_core.envs.gymnax_env import GymnaxEnv
+from groove_core.evaluation.suites import curve_points, rule_for
+from groove_core.evaluation.train import Trainer
 from groove_core.host_loop import ReturnTracker, train_on_host
 from groove_core.lpg.network import init_lpg
 from groove_core.lpg.rule import LPGRule
@@ -142,15 +147,10 @@ def _is_gymnax_env(env) -> bool:
 
 def default_agent(env):
     """Tabular for tabular observations, else an MLP D(64)-D(64) over the flattened ones."""
-    from groove_core.agents.networks import make_agent
-
     return make_agent("tabular" if env.num_tabular_states is not None else "mlp", env)
 
 
 def rule_for_agent(rule: LPGRule, agent) -> LPGRule:
-    from groove_core.agents.networks import TabularAgent
-    from groove_core.evaluation.suites import rule_for
-
     return rule if isinstance(agent, TabularAgent) else rule_for("minatar", rule)
 
 
@@ -191,8 +191,6 @@ def train_agent(env, rule: LPGRule, eta, *, num_updates: int, seed: int = 0, num
 
 
 def _train_jax(env, rule, eta, num_updates, seed, num_envs, rollout_len, env_params, agent, eval_episodes, adapt):
-    from groove_core.evaluation.train import Trainer
-
     if env_params is None:
         env_params = getattr(env, "default_params", None)
     if env_params is None:
@@ -233,8 +231,6 @@ def _make_vector_env(env, num_envs: int, seed: int):
 def _gym_agent(venv):
     import gymnasium as gym
 
-    from groove_core.agents.networks import MLPAgent, TabularAgent
-
     obs_space, act_space = venv.single_observation_space, venv.single_action_space
     if not isinstance(act_space, gym.spaces.Discrete):
         raise ValueError(f"the learned rule needs a discrete action space, got {act_space}")
@@ -261,8 +257,6 @@ class _GymnasiumVec:
 def train_on_gymnasium(env, rule: LPGRule, eta, *, num_updates: int, seed: int = 0, num_envs: int = 16,
                        rollout_len: int = 20, agent=None, adapt_rule: bool = True) -> TrainedAgent:
     """The host loop for a gymnasium environment (see `train_agent`)."""
-    from groove_core.evaluation.suites import curve_points
-
     venv, obs = _make_vector_env(env, num_envs, seed)
     try:
         agent = agent or _gym_agent(venv)

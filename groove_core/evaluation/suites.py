@@ -29,6 +29,9 @@ The work unit is one environment and a tuple of agent seeds, vmapped together in
 one jit for the in-jit suites (`train_env`); the service sends one per Ray task. Each
 seed's key depends only on (suite, environment, seed, role), so results do not depend on
 how seeds are grouped into tasks.
+
+MinAtar and the ALE are imported by the functions that run them: the GPU image of
+`benchmarks/device_check.sh` has neither, and MinAtar alone takes ~4 s to import.
 """
 
 from __future__ import annotations
@@ -43,8 +46,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from groove_core.agents.networks import make_agent
+from groove_core.agents.networks import NatureCNNAgent, make_agent
 from groove_core.envs import optimal
+from groove_core.envs.atari_scores import atari57_games, human_normalized
 from groove_core.envs.levels import LevelDistribution
 from groove_core.evaluation import stats
 from groove_core.evaluation.level_sets import (  # noqa: F401  (the suite's names, re-exported)
@@ -101,8 +105,6 @@ class Suite:
             return tuple(heldout_name(i) for i in range(num_heldout)) + handcrafted_layouts()
         if self.name == "minatar":
             return MINATAR
-        from groove_core.envs.atari_scores import atari57_games
-
         return atari57_games()
 
     def default_envs(self, num_heldout: int = NUM_HELDOUT) -> tuple[str, ...]:
@@ -297,7 +299,6 @@ def curve_points(per_update: np.ndarray, points: int = CURVE_POINTS) -> np.ndarr
 
 
 def _train_atari(game, seeds, rule, meta_params, budget, updates, role, env_options) -> EnvOutcome:
-    from groove_core.agents.networks import NatureCNNAgent
     from groove_core.envs.atari import AtariVecEnv, train_on_atari
 
     with AtariVecEnv(game, 1, 0) as probe:
@@ -334,8 +335,6 @@ def normalize(suite: str, env_name: str, returns, baseline: Baseline | None = No
     is not `stats.a2c_normalisable`, given its V* ``optimal`` where known) or
     human-normalised (Atari)."""
     if get_suite(suite).normalizer == "human":
-        from groove_core.envs.atari_scores import human_normalized
-
         return np.asarray(human_normalized(env_name, returns), np.float64)
     if baseline is None:
         raise ValueError(f"{suite} scores need an A2C baseline for {env_name!r}")

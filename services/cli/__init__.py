@@ -11,9 +11,19 @@ that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
+import re
 import sys
 
+from services.cli import baseline as cli_baseline
+from services.cli import compare as cli_compare
+from services.cli import config as cli_config
+from services.cli import levels as cli_levels
+from services.cli import metatest as cli_metatest
+from services.cli import sync as cli_sync
+from services.cli import train as cli_train
+from services.cli import ui as cli_ui
 from services.runtime.errors import RuntimeFailure, UsageError
 
 
@@ -26,9 +36,6 @@ class _Parser(argparse.ArgumentParser):
 
 def _suggest(message: str) -> str:
     """argparse's "invalid choice: 'trian' (choose from ...)" with the nearest choice named."""
-    import difflib
-    import re
-
     m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
     if not m:
         return message
@@ -38,15 +45,6 @@ def _suggest(message: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from services.cli import baseline as cli_baseline
-    from services.cli import compare as cli_compare
-    from services.cli import config as cli_config
-    from services.cli import levels as cli_levels
-    from services.cli import metatest as cli_metatest
-    from services.cli import sync as cli_sync
-    from services.cli import train as cli_train
-    from services.cli import ui as cli_ui
-
     parser = _Parser(prog="groove", description="GROOVE: meta-learned RL update rules.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     cli_levels.add_parser(sub)

@@ -27,12 +27,14 @@ from __future__ import annotations
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from groove_core.evaluation.stats import AGGREGATES
 from services.cli.common import looks_like_run_id
+from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, UsageError, check_writable, one_line
 
 TIE = 1e-9
@@ -75,10 +77,7 @@ def load_input(ref: str, uri: str | None = None) -> dict[str, dict]:
             raise UsageError(f"{ref}: not valid JSON") from None
     if not looks_like_run_id(ref):
         raise UsageError(f"{ref}: no such file (and not an MLflow run id)")
-    import tempfile
-
     from services import tracking
-    from services.runtime import paths
 
     uri = uri or paths.default_tracking_uri()
     client = tracking.connect(uri)

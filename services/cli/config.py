@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 
+from services.config import typed as typed_config
 from services.config.presets import PRESETS
 
 
@@ -45,7 +46,6 @@ def _text(v) -> str:
 
 def run(args) -> int:
     from services.config import job as config
-    from services.config import typed as typed_config
 
     job = config.resolve(args.preset, args.config, args.overrides, {})
     rows = typed_config.describe(config.TrainJobConfig, config.TrainJobConfig(), job)

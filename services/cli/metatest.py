@@ -27,7 +27,10 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import tempfile
+import textwrap
 import time
+import warnings
 from pathlib import Path
 
 from services.cli.common import interrupt_on_stop_signals
@@ -90,8 +93,6 @@ def add_parser(sub) -> None:
 def _show_source_required(p) -> None:
     """argparse shows a group that is not required in brackets; the η source is required,
     unless ``--untrained`` alone asks for the default rule's fresh η: say so in the usage."""
-    import textwrap
-
     usage = " ".join(p.format_usage().removeprefix("usage: ").split())
     group = "[--checkpoint DIR | --run-id ID | --eta FILE | --model URI]"
     if group in usage:
@@ -198,8 +199,6 @@ def checkpoint_dir(args) -> Path:
 
 
 def _model_source(args):
-    import tempfile
-
     from services import metatest, tracking
     from services.tracking import registry
 
@@ -270,8 +269,6 @@ def run(args) -> int:
 
     started_ray = False
     if not args.in_process:
-        import warnings
-
         with warnings.catch_warnings():
             # JAX is imported by then (the suites were checked); Ray's forked helpers never run JAX.
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)

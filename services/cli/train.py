@@ -29,6 +29,8 @@ from pathlib import Path
 
 from services.cli.common import (MetaTrainProgress, install_stop_signals, register_run, run_directory, run_tags,
                                  show_warning, validated_steps)
+from services.config import layers, schema
+from services.config import typed as typed_config
 from services.config.presets import DEFAULT_PRESET, PRESETS
 from services.runtime import disk, paths
 from services.runtime.cluster import connect_ray
@@ -91,9 +93,6 @@ class _Plan:
 
 
 def _plan(args) -> _Plan:
-    from services.config import layers, schema
-    from services.config import typed as typed_config
-
     if args.resume is None:
         data = layers.job_data(args.preset, args.config, args.overrides, _flags(args))
         schema.check(data)  # unknown keys and mistyped values, refused before JAX is imported

@@ -31,6 +31,7 @@ from typing import Any
 
 import yaml
 
+from groove_core.curriculum.scores import SCORE_FUNCTIONS
 from groove_core.metatrain import MetaTrainConfig
 from services.config import layers
 from services.config import typed as typed_config
@@ -184,8 +185,6 @@ def _choice(cfg, key: str, choices) -> None:
 def validate(cfg: TrainJobConfig) -> None:
     """Reject impossible values, naming the key; the checks need no cluster (see
     `check_cluster` for those that do)."""
-    from groove_core.curriculum.scores import SCORE_FUNCTIONS
-
     for key in (
         "num_lifetimes",
         "eval_episodes",

@@ -77,6 +77,7 @@ def check(data: dict, schema: dict | None = None, prefix: str = "") -> None:
 
 def main() -> None:
     """Write ``schema.json`` from the dataclasses (imports the core)."""
+    # Imported here: the check above must stay free of JAX, which job.py imports.
     from services.config.job import TrainJobConfig
 
     path = resources.files("services").joinpath("config", SCHEMA_FILE)

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
+import jax
+import ray
+
 from groove_core.evaluation.suites import EnvOutcome
 from services.metatest.baseline_cache import BaselineCache
 from services.metatest.plan import (
@@ -41,8 +44,6 @@ class RayExecutor:
     """One Ray task per `Task` on the connected cluster; η goes to the object store once."""
 
     def __init__(self, gpu_fraction: float | None = None, num_cpus: float = 1.0):
-        import ray
-
         if not ray.is_initialized():
             raise RuntimeError("connect to Ray (ray.init) before making a RayExecutor")
         gpus = float(ray.cluster_resources().get("GPU", 0))
@@ -51,9 +52,6 @@ class RayExecutor:
         self._remote = ray.remote(ray_task_body)
 
     def submit(self, tasks: list[Task], eta) -> list:
-        import jax
-        import ray
-
         eta_ref = ray.put(jax.device_get(eta))
         options: dict[str, Any] = {"num_cpus": self.num_cpus, "max_retries": 1}
         if self.gpu_fraction:
@@ -64,8 +62,6 @@ class RayExecutor:
         return [self._remote.options(**options).remote(t, eta_ref if t.uses_eta else None) for t in tasks]
 
     def map(self, tasks: list[Task], eta, on_done: Callable[[Task], None] | None = None) -> list[EnvOutcome]:
-        import ray
-
         refs = self.submit(tasks, eta)
         index = {ref: i for i, ref in enumerate(refs)}
         out: list[EnvOutcome | None] = [None] * len(refs)
@@ -80,8 +76,6 @@ class RayExecutor:
 
 
 def _get(ref, task: Task) -> EnvOutcome:
-    import ray
-
     try:
         return ray.get(ref)
     except ray.exceptions.RayError as e:
@@ -131,8 +125,6 @@ class PendingMetatest:
         self._args = (requests, p, tasks, refs, cache, info, reps)
 
     def ready(self) -> bool:
-        import ray
-
         refs = self._args[3]
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
         return len(done) == len(refs)

@@ -19,6 +19,7 @@ COLORS = {"groove": "tab:red", "lpg": "tab:blue", "pvl": "tab:green", "l1": "tab
 
 def pyplot():
     """matplotlib.pyplot on the file-only backend (no display on a server)."""
+    # Imported here: the backend must be chosen before pyplot loads, and pyplot costs ~1 s.
     import matplotlib
 
     matplotlib.use("Agg")

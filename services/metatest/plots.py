@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.metatest import figures
 from services.metatest.baseline_cache import as_array
 
 CURVES_SHOWN = 16  # learning curves on the curves figure's page
@@ -16,8 +17,6 @@ def write_plots(result: dict, directory: str | Path) -> list[Path]:
     """curves (mean learning curve per environment), scores (the distribution of
     per-environment scores, with the 75 % line) and, when there is one, profile; each as
     PNG (150 dpi) and SVG."""
-    from services.metatest import figures
-
     plt = figures.pyplot()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,10 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from groove_core.portable import load_eta, read_eta_file, untrained_eta
+from services import checkpoints
+from services.config import job as config
+
 # -- where η comes from -------------------------------------------------------------------
 
 # Curriculum score -> the method's name in reports (GROOVE is LPG with algorithmic regret).
@@ -29,8 +33,6 @@ class Source:
 
     def untrained(self) -> "Source":
         """The η this run started from: the baseline every trained η is compared against."""
-        from groove_core.portable import untrained_eta
-
         if self.seed is None:
             raise ValueError("the source records no meta-training seed to draw an untrained η from")
         return dataclasses.replace(self, eta=untrained_eta(self.rule, self.seed), method="untrained", step=0)
@@ -40,9 +42,6 @@ def load_checkpoint(directory: str | Path, which: str | int = "latest") -> Sourc
     """η (and the rule it drives) from a training run's checkpoint: ``"latest"`` (the
     newest intact one), ``"best"`` (the best on the run's validation set; the latest
     when none was validated) or a meta-step."""
-    from services import checkpoints
-    from services.config import job as config
-
     ckpt = checkpoints.Checkpointer(directory)
     meta = ckpt.latest_meta()
     job = config.from_dict(meta["config"])
@@ -66,8 +65,6 @@ def load_checkpoint(directory: str | Path, which: str | int = "latest") -> Sourc
 
 def load_eta_file(path: str | Path) -> Source:
     """η from a `groove export-eta` file."""
-    from groove_core.portable import load_eta, read_eta_file
-
     rule, eta = load_eta(path)
     src = read_eta_file(path)[0].get("source", {})
     return Source(rule=rule, eta=eta, method=src.get("method") or "lpg", seed=src.get("seed"),

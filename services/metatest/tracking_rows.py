@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
+from mlflow.entities import Metric
 
+from services import tracking
 from services.metatest.baseline_cache import as_array
+from services.runtime import paths
 
 # -- MLflow -----------------------------------------------------------------------------------
 
@@ -42,9 +46,6 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
                      params: dict, tags: dict) -> str:
     """A child run of ``parent_run_id`` (in its experiment) when that run exists, else a run
     of its own in ``experiment``."""
-    from services import tracking
-    from services.runtime import paths
-
     tags = {**tracking.source_tags(tracking.git_state(), "groove metatest"), **tags}
     exp_id = None
     if parent_run_id:
@@ -62,12 +63,6 @@ def start_mlflow_run(client, uri: str, *, parent_run_id: str | None, experiment:
 
 
 def log_results(client, run_id: str, results: dict[str, dict], files: list[Path]) -> None:
-    import time
-
-    from mlflow.entities import Metric
-
-    from services import tracking
-
     ts = int(time.time() * 1000)
     rows = [Metric(k, v, ts, s) for k, v, s in mlflow_metrics(results)]
     for i in range(0, len(rows), tracking.MAX_BATCH):

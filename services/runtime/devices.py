@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from collections import Counter
 
+import jax
+
 
 def device_names() -> list[str]:
     """``platform:kind`` of every device this process's JAX sees, e.g. ``gpu:NVIDIA H100 80GB HBM3``."""
-    import jax
-
     return [f"{d.platform}:{d.device_kind}" for d in jax.devices()]
 
 

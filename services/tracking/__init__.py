@@ -25,6 +25,8 @@ import warnings
 from collections import deque
 from pathlib import Path
 
+from mlflow.entities import Metric
+
 from services.tracking.spool import METRICS_NAME, Artifact, Owed, Spool
 
 # The store's side (connect, experiments, runs), part of this package's API.
@@ -210,8 +212,6 @@ class Tracker:
 
     def _send(self) -> bool:
         """Try to send everything pending; False (and spool the rest) on the first failure."""
-        from mlflow.entities import Metric
-
         try:
             if self._unsure:
                 self._drop_landed()

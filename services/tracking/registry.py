@@ -29,21 +29,18 @@ import math
 import os
 from pathlib import Path
 
+import mlflow
+import mlflow.pyfunc
+import pydantic  # MLflow's own dependency
+
+from groove_core.evaluation import suites
+from groove_core.portable import export_eta, load_eta
+
 ETA_ARTIFACT = "eta"
 CONFIG_ARTIFACT = "config"
 # The run's best validated η and its last one. MLflow reserves the alias "latest"
 # (models:/NAME/latest already means the newest version), hence "last".
 ALIASES = ("best", "last")
-
-try:
-    import mlflow.pyfunc as _pyfunc
-
-    _PythonModel = _pyfunc.PythonModel
-except ImportError:  # the GPU image of benchmarks/device_check.sh has no MLflow
-    _PythonModel = object
-
-
-import pydantic  # noqa: E402  (MLflow's own dependency)
 
 
 class AgentRun(pydantic.BaseModel):
@@ -54,19 +51,15 @@ class AgentRun(pydantic.BaseModel):
     seed: int = 0
 
 
-class EtaModel(_PythonModel):
+class EtaModel(mlflow.pyfunc.PythonModel):
     """A learned update rule that trains fresh agents (the pyfunc flavour of η)."""
 
     def load_context(self, context):
-        from groove_core.portable import load_eta
-
         self.rule, self.eta = load_eta(context.artifacts[ETA_ARTIFACT])
 
     # The type hints are the model's signature: MLflow validates the input against them
     # (a DataFrame with the columns env, updates and optionally seed arrives as rows).
     def predict(self, context, model_input: list[AgentRun], params=None) -> list[float]:
-        from groove_core.evaluation import suites
-
         returns = []
         for row in model_input:
             row = AgentRun.model_validate(row) if not isinstance(row, AgentRun) else row
@@ -81,8 +74,6 @@ class EtaModel(_PythonModel):
 def suite_of(name: str) -> tuple[str, str]:
     """``(suite, env)`` of an environment name (``suite:env`` also accepted); ValueError
     naming the suites' choices otherwise."""
-    from groove_core.evaluation import suites
-
     if ":" in name and name.split(":", 1)[0] in suites.SUITES:
         suite, env = name.split(":", 1)
         suites.get_suite(suite).resolve_envs([env])
@@ -122,13 +113,11 @@ def register(client, uri: str, run_id: str, name: str, files: dict[str, tuple[Pa
     share a version), the η of meta-step ``step``, as an MLflow model of the run at that
     step, register it under ``name`` (described by `describe`) and set the aliases;
     returns alias → version."""
-    import mlflow
-
     with fluent_uri(uri):
-        return _register(client, run_id, name, files, mlflow, step, validation)
+        return _register(client, run_id, name, files, step, validation)
 
 
-def _register(client, run_id: str, name: str, files, mlflow, step: int, validation) -> dict[str, str]:
+def _register(client, run_id: str, name: str, files, step: int, validation) -> dict[str, str]:
     try:
         client.get_registered_model(name)
     except Exception:
@@ -173,8 +162,6 @@ class RunRegistrar:
         self.versions: dict[int, str] = {}  # meta-step -> model version
 
     def register(self, alias: str, step: int, rule, eta, info: dict | None = None) -> str:
-        from groove_core.portable import export_eta
-
         if step not in self.versions:
             path = export_eta(self.directory / f"eta_step{step:06d}.groove", rule, eta,
                               {"run_id": self.run_id, "step": int(step), "tracking_uri": self.uri, **(info or {})})
@@ -191,8 +178,6 @@ def fluent_uri(uri: str):
     """MLflow's fluent API (log_model, download_artifacts) pointed at ``uri`` for a block,
     then put back: `mlflow.set_tracking_uri` also sets ``$MLFLOW_TRACKING_URI``, which would
     otherwise become this process's default store."""
-    import mlflow
-
     saved_env, saved = os.environ.get("MLFLOW_TRACKING_URI"), mlflow.get_tracking_uri()
     mlflow.set_tracking_uri(uri)
     try:
@@ -207,8 +192,6 @@ def fluent_uri(uri: str):
 
 def download_eta(model_uri: str, tracking_uri: str, directory: Path) -> Path:
     """The portable η file of a registered (or logged) groove model, downloaded."""
-    import mlflow
-
     with fluent_uri(tracking_uri):
         local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(directory)))
     found = [p for p in local.rglob("*.groove")]

@@ -15,6 +15,9 @@ import subprocess
 import urllib.parse
 from pathlib import Path
 
+from mlflow import MlflowClient
+from mlflow.entities import Param, RunTag
+
 from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, one_line
 
@@ -68,8 +71,6 @@ def git_state(start: Path | None = None) -> dict[str, str]:
 def connect(uri: str):
     """An `MlflowClient` for ``uri`` that has answered once; RuntimeFailure otherwise, in one
     whole line that names the URI and the cause."""
-    from mlflow import MlflowClient
-
     # The sqlite store logs its table creation at INFO; keep the CLI's stderr for us.
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     logging.getLogger("alembic").setLevel(logging.WARNING)
@@ -184,8 +185,6 @@ def start_run(
 
 def create_run(client, exp_id: str, run_name: str, tags: dict[str, str], params: dict) -> str:
     """A run in experiment ``exp_id`` with its tags and params, in MLflow's batch sizes."""
-    from mlflow.entities import Param, RunTag
-
     run = client.create_run(exp_id, tags=tags, run_name=run_name)
     items = [Param(k, str(v)) for k, v in params.items()]
     for i in range(0, len(items), MAX_PARAMS):

@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import threading
 
+import psutil
+from mlflow.system_metrics.metrics.cpu_monitor import CPUMonitor
+
 
 class ProcessMonitor:
     """This process and its descendants, in MLflow's collector shape (``collect_metrics``,
@@ -23,15 +26,11 @@ class ProcessMonitor:
     core, summed, since the last sample) and count."""
 
     def __init__(self, pid: int | None = None):
-        import psutil
-
         self.root = psutil.Process(pid)
         self._seen: dict = {}  # pid -> psutil.Process, so each CPU figure is since its last sample
         self._sample: dict[str, float] = {}
 
     def _tree(self) -> list:
-        import psutil
-
         try:
             procs = [self.root, *self.root.children(recursive=True)]
         except psutil.NoSuchProcess:
@@ -42,8 +41,6 @@ class ProcessMonitor:
         return tree
 
     def collect_metrics(self) -> None:
-        import psutil
-
         rss = cpu = 0.0
         count = 0
         for p in self._tree():
@@ -65,8 +62,6 @@ class ProcessMonitor:
 
 class SystemMetrics:
     def __init__(self, tracker, interval_s: float, first_step: int = 0):
-        from mlflow.system_metrics.metrics.cpu_monitor import CPUMonitor
-
         self.tracker, self.interval_s, self.step = tracker, interval_s, first_step
         self.monitors = [CPUMonitor(), ProcessMonitor()]
         try:
