@@ -136,13 +136,14 @@ def main():
     rollouts = rollouts_fn(trainer)
     lpg_fwd, lpg_grad = lpg_fns(trainer, key)
     one = np.zeros(1, np.int32)
+    evaluate = jax.jit(trainer.learner.evaluate_rows)
     parts = {
         "advance": lambda: trainer.learner._advance(state.eta, life, key, rows),
         "advance_no_lpg": lambda: small.learner._advance(eta_small, life_small, key, rows),
         "rollouts": lambda: rollouts(life.agents, life.levels, lt.row_keys(key, rows)),
         "lpg_fwd": lambda: lpg_fwd(state.eta),
         "lpg_fwd_bwd": lambda: lpg_grad(state.eta),
-        "evaluate": lambda: trainer.learner._evaluate(key, jnp.asarray(one), take(life.agents.params, one), take(life.levels, one)),
+        "evaluate": lambda: evaluate(key, jnp.asarray(one), take(life.agents.params, one), take(life.levels, one)),
     }
     for fn in parts.values():
         jax.block_until_ready(fn())

@@ -86,7 +86,6 @@ class LearnerPhase:
         self._advance = jax.jit(
             lambda eta, life, key, rows: lt.advance(eta, life, key, rows, env, agent, rule, meta_cfg)
         )
-        self._evaluate = jax.jit(jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0)))
         self._step = jax.jit(self.traced_step)
         self._restart = jax.jit(self.traced_restart)
 
@@ -101,6 +100,10 @@ class LearnerPhase:
         optimum = optimal_return(level, self.env.table_size, self.env.table_objects)
         return final, random_policy_return(k_random, self.env, level, n), optimum
 
+    def evaluate_rows(self, key, rows, params, levels):
+        """`evaluate_row` over a batch: ``rows`` [N], their agents' ``params`` and ``levels``."""
+        return jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0))(key, rows, params, levels)
+
     def evaluate_ended(self, key, rows, life: lt.Lifetimes, ended):
         """``(final, random, optimal)`` float32 [B] returns of the rows where ``ended``
         (bool [B]), NaN elsewhere. On device, in passes of ``eval_chunk`` rows, as many as
@@ -111,13 +114,12 @@ class LearnerPhase:
         # The ended rows first, then the out-of-range row `size`: it evaluates row 0 and
         # its results are dropped.
         order = jnp.nonzero(ended, size=-(-size // chunk) * chunk, fill_value=size)[0]
-        evaluate = jax.vmap(self.evaluate_row, in_axes=(None, 0, 0, 0))
 
         def one_pass(carry):
             i, out = carry
             at = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
             src = jnp.minimum(at, size - 1)
-            got = evaluate(key, rows[src], take(life.agents.params, src), take(life.levels, src))
+            got = self.evaluate_rows(key, rows[src], take(life.agents.params, src), take(life.levels, src))
             return i + 1, tuple(o.at[at].set(g.astype(o.dtype), mode="drop") for o, g in zip(out, got))
 
         nan = jnp.full(size, jnp.nan, jnp.float32)

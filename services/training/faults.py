@@ -305,8 +305,8 @@ class Workers:
         where = self.answers([lr.node.remote() for lr in self.learners])
         moved = 0
         for node in sorted(set(free) - set(where.values())):
-            units = lambda x: int(round(x * placement.UNITS))  # noqa: E731  (Ray's own resolution)
-            room = min(units(free[node].get(k, 0.0)) // units(v) for k, v in self.needs.items() if units(v) > 0)
+            room = min(placement.units(free[node].get(k, 0.0)) // placement.units(v)
+                       for k, v in self.needs.items() if placement.units(v) > 0)
             for i in sorted(self.displaced - self.log.dead)[:room]:
                 moved += self._move(i, node)
         return moved

@@ -30,18 +30,23 @@ SPREAD = "SPREAD"
 UNITS = 10_000  # Ray keeps resource amounts as integer multiples of 1/10000
 
 
+def units(amount: float) -> int:
+    """A resource amount in Ray's units, floored (the 1e-6 absorbs float error: 0.3 is 3000)."""
+    return int(amount * UNITS + 1e-6)
+
+
 def fit_share(capacities, count: int, cap: float = 1.0) -> float:
     """The largest share ≤ ``cap``, a multiple of 1/10000, such that ``count`` actors of
     that many CPUs fit onto nodes with ``capacities`` CPUs (node by node); 0.0 when not
     even 1/10000 each fits."""
     if count <= 0:
         return float(cap)
-    nodes = [int(c * UNITS + 1e-6) for c in capacities if c > 0]  # in units, floored
+    nodes = [units(c) for c in capacities if c > 0]
 
     def fits(s: int) -> bool:
         return sum(c // s for c in nodes) >= count
 
-    lo, hi = 0, int(cap * UNITS + 1e-6)  # fits(lo) holds (lo = 0 means "none"), search up to hi
+    lo, hi = 0, units(cap)  # fits(lo) holds (lo = 0 means "none"), search up to hi
     while lo < hi:
         mid = (lo + hi + 1) // 2
         if fits(mid):

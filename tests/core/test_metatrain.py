@@ -266,6 +266,6 @@ def test_evaluation_on_device_covers_exactly_the_ended_rows(trainer, run, chunk)
         for g in got:
             assert np.isnan(g[~mask]).all() and np.isfinite(g[mask]).all()
         if idx.size:
-            want = base._evaluate(key, rows[idx], take(life.agents.params, idx), take(life.levels, idx))
+            want = jax.jit(base.evaluate_rows)(key, rows[idx], take(life.agents.params, idx), take(life.levels, idx))
             for g, w in zip(got, want):
                 np.testing.assert_allclose(g[idx], np.asarray(w), rtol=1e-5, atol=1e-6)

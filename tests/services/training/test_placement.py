@@ -13,6 +13,12 @@ def slots(capacities, share) -> int:
     return sum(int(c * UNITS + 1e-6) // s for c in capacities)
 
 
+def test_amounts_in_rays_units_are_floored_past_float_error():
+    assert placement.units(0.3) == 3000  # 0.3 * 10000 is 2999.9999999999995 in floats
+    assert placement.units(0.66669) == 6666
+    assert placement.units(8.0) == 80_000
+
+
 def test_share_fits_node_by_node():
     assert fit_share([2.0], 5) == 0.4
     assert fit_share([2.0], 3) == 0.6666  # floored: three of 0.6667 would not fit in 2 CPUs
