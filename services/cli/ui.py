@@ -1,6 +1,6 @@
 """`groove ui`: the MLflow UI for the groove tracking store, on this machine only.
 
-    groove ui [--tracking-uri URI] [--port PORT]
+    groove ui [--tracking-uri URI] [--port PORT] [--verbose]
 
 Serves the default store (``<groove home>/mlflow.db``, or ``$MLFLOW_TRACKING_URI``) or
 ``--tracking-uri`` at http://127.0.0.1:PORT until Ctrl-C. Loopback only: the store
@@ -21,7 +21,12 @@ The server runs tethered (`services.runtime.tether`): it stops when ``groove ui`
 warnings, the tracebacks of MLflow 3.18's assistant endpoint, which 500s without a
 provider configured and cannot be switched off) goes to ``ui.log`` in the groove home;
 no access log is written. The console gets groove's lines only: the URL once the server
-answers, with how long that took.
+answers, with how long that took. ``--verbose`` shows the server's output on the console
+instead, with an access line per request.
+
+The assistant's panel cannot be switched off from the server; in the browser, the × at
+the top right of the panel closes it, and MLflow remembers that per browser (local
+storage, ``mlflow.assistant.panelOpen``).
 """
 
 from __future__ import annotations
@@ -53,14 +58,18 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--tracking-uri", default=None, help="MLflow store to show (default: sqlite store under the groove home)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port on 127.0.0.1 (default {DEFAULT_PORT})")
+    p.add_argument("--verbose", action="store_true",
+                   help="the server's own output on the console, with an access line per request (default: ui.log)")
     p.set_defaults(run=run)
 
 
-def server_command(uri: str, port: int) -> list[str]:
+def server_command(uri: str, port: int, access_log: bool = False) -> list[str]:
     """The ``mlflow server`` command line for ``uri`` on loopback ``port``."""
     cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", uri,
            "--host", HOST, "--port", str(port), "--workers", "1", "--no-serve-artifacts",
-           "--allowed-hosts", ALLOWED_HOSTS, "--uvicorn-opts", "--no-access-log"]
+           "--allowed-hosts", ALLOWED_HOSTS]
+    if not access_log:
+        cmd += ["--uvicorn-opts", "--no-access-log"]
     db = paths.sqlite_path(uri)
     if db is not None:
         cmd += ["--default-artifact-root", (db.parent / "mlartifacts").as_uri()]
@@ -104,10 +113,12 @@ def run(args) -> int:
             # server's process group is stopped. Its own session: a terminal's Ctrl-C reaches
             # this process only, which then stops the server in order.
             t0 = time.monotonic()
-            proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port)],
-                                    env=server_env(), stdin=subprocess.PIPE, stdout=log, stderr=log,
+            out = None if args.verbose else log  # None: this console's
+            proc = subprocess.Popen([sys.executable, tether.__file__, *server_command(uri, args.port, args.verbose)],
+                                    env=server_env(), stdin=subprocess.PIPE, stdout=out, stderr=out,
                                     start_new_session=True)
-            print(f"groove ui: starting the MLflow server for {uri} (its log: {log_path})", flush=True)
+            where = "its output below" if args.verbose else f"its log: {log_path}"
+            print(f"groove ui: starting the MLflow server for {uri} ({where})", flush=True)
             ready = _wait_ready(proc, args.port)
             if ready:
                 # MLflow 3.18's sidebar defaults to its GenAI view, a per-browser choice (localStorage

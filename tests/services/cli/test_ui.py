@@ -127,3 +127,29 @@ def test_ui_refuses_bad_targets(tmp_path):
         code, err = groove("ui", "--tracking-uri", paths.sqlite_uri(tmp_path / "mlflow.db"), "--port", str(s.getsockname()[1]))
     assert code == 1 and "in use" in err
     assert err.count("\n") == 1  # one line, no traceback
+
+
+def test_ui_verbose_shows_the_servers_output_with_an_access_line_per_request(tmp_path):
+    from mlflow import MlflowClient
+
+    uri = paths.sqlite_uri(tmp_path / "mlflow.db")
+    MlflowClient(uri).create_experiment("ui-verbose", artifact_location=(tmp_path / "mlartifacts").as_uri())
+    port = free_port()
+    exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
+    proc = subprocess.Popen([exe, "ui", "--tracking-uri", uri, "--port", str(port), "--verbose"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        deadline, status = time.monotonic() + 180, None
+        while time.monotonic() < deadline and proc.poll() is None and status is None:
+            try:
+                status = get(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search?max_results=5")[0]
+            except (urllib.error.URLError, OSError):
+                time.sleep(0.5)
+        assert status == 200, proc.poll()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "its output below" in out and "GET /api/2.0/mlflow/experiments/search" in out
