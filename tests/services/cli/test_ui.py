@@ -29,6 +29,27 @@ def get(url: str):
         return r.status, r.read()
 
 
+def first_answer(proc, url: str, timeout: float = 180):
+    """``(status, body)`` of ``url`` once the server started as ``proc`` answers it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            return get(url)
+        except (urllib.error.URLError, OSError):
+            time.sleep(0.5)
+    raise AssertionError(f"no answer from {url} (the server exited {proc.poll()})")
+
+
+def ctrl_c(proc) -> tuple[str, str]:
+    """SIGINT to ``proc``, as a terminal's Ctrl-C; its output once it exited (killed if it hangs)."""
+    try:
+        proc.send_signal(signal.SIGINT)
+        return proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 def groove(*argv):
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -72,14 +93,8 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
         signal.signal(signal.SIGINT, previous)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline, status = time.monotonic() + 180, None
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                status, page = get(base + "/")
-                break
-            except (urllib.error.URLError, OSError):
-                time.sleep(0.5)
-        assert status == 200, proc.poll()
+        status, page = first_answer(proc, base + "/")
+        assert status == 200
         assert b"<html" in page.lower()
         # The run's artifact, read from its file location (no proxying, nothing in cwd).
         status, body = get(f"{base}/get-artifact?path=config.yaml&run_uuid={run_id}")
@@ -96,11 +111,8 @@ def test_ui_serves_the_store_then_stops_on_ctrl_c(tmp_path):
         assert str(mv["version"]) == str(versions["best"]) and mv["run_id"] == run_id
         server = psutil.Process(proc.pid).children(recursive=True)
         assert any("mlflow" in p.cmdline() for p in server) and any("uvicorn" in p.cmdline() for p in server)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        out, err = ctrl_c(proc)
     assert proc.returncode == 0, err
     assert f"http://127.0.0.1:{port}/#/experiments?workflowType=machine_learning" in out and "Traceback" not in err
     # A quiet console: groove's lines only, the URL once the server answers; the server's
@@ -139,17 +151,8 @@ def test_ui_verbose_shows_the_servers_output_with_an_access_line_per_request(tmp
     proc = subprocess.Popen([exe, "ui", "--tracking-uri", uri, "--port", str(port), "--verbose"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
-        deadline, status = time.monotonic() + 180, None
-        while time.monotonic() < deadline and proc.poll() is None and status is None:
-            try:
-                status = get(f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search?max_results=5")[0]
-            except (urllib.error.URLError, OSError):
-                time.sleep(0.5)
-        assert status == 200, proc.poll()
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
+        assert first_answer(proc, f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/search?max_results=5")[0] == 200
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        out, _ = ctrl_c(proc)
     assert proc.returncode == 0, out
     assert "its output below" in out and "GET /api/2.0/mlflow/experiments/search" in out
