@@ -50,6 +50,14 @@ def _run(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, check=check, timeout=60)
 
 
+def _bits(rate: str) -> int:
+    """tc's rate spelling (``10gbit``, ``100mbit``, ``500kbit``) in bits per second."""
+    for suffix, scale in (("gbit", 10**9), ("mbit", 10**6), ("kbit", 10**3), ("bit", 1)):
+        if rate.endswith(suffix):
+            return int(float(rate[: -len(suffix)]) * scale)
+    raise ValueError(f"rate {rate!r}: expected a number and gbit, mbit, kbit or bit")
+
+
 class NetnsCluster:
     """The cluster named ``name``: ``up()``, then ``exec``/``popen`` on a host, ``cut``,
     ``mend`` and ``slow`` its link, ``down()``. ``root`` holds the token, the hosts'
@@ -127,13 +135,34 @@ class NetnsCluster:
         _run("ip", "-n", self._switch(), "link", "set", self._veth(host)[1], "up")
 
     def slow(self, host: str, delay_ms: float, rate: str = "1gbit") -> None:
-        """Every packet the host sends waits ``delay_ms`` and the link carries ``rate`` (tc netem)."""
-        _run("ip", "netns", "exec", self.ns(host), "tc", "qdisc", "replace", "dev", self._veth(host)[0], "root",
-             "netem", "delay", f"{delay_ms}ms", "rate", rate)
+        """The host's link carries ``rate`` each way (tc on both ends of its veth: the host's
+        end shapes what it sends, the switch's end what it receives) and, when ``delay_ms``
+        is above 0, every packet the host sends waits that long (so a round trip to an
+        unslowed host takes ``delay_ms`` more). A rate alone is a token bucket (tbf); a
+        delay needs netem, which some kernels lack (`has_netem`): then this raises."""
+        if delay_ms > 0 and not self.has_netem():
+            raise RuntimeError("this kernel has no netem qdisc (sch_netem), so no delay can be added; "
+                               "a rate alone works (tbf): slow HOST 0 RATE")
+        inner, outer = self._veth(host)
+        for ns, dev, delay in ((self.ns(host), inner, delay_ms), (self._switch(), outer, 0)):
+            if delay > 0:
+                shape = ["netem", "delay", f"{delay}ms", "rate", rate]
+            else:  # a bucket of 1 ms at the rate (at least 64 KB), so a burst cannot carry a whole message
+                shape = ["tbf", "rate", rate, "burst", str(max(64 * 1024, _bits(rate) // 8 // 1000)),
+                         "latency", "1s"]
+            _run("ip", "netns", "exec", ns, "tc", "qdisc", "replace", "dev", dev, "root", *shape)
+
+    def has_netem(self) -> bool:
+        """Whether this kernel has tc's netem qdisc (tried on the switch's loopback)."""
+        add = _run("ip", "netns", "exec", self._switch(), "tc", "qdisc", "replace", "dev", "lo", "root",
+                   "netem", "delay", "0ms", check=False)
+        _run("ip", "netns", "exec", self._switch(), "tc", "qdisc", "del", "dev", "lo", "root", check=False)
+        return add.returncode == 0
 
     def unslow(self, host: str) -> None:
-        _run("ip", "netns", "exec", self.ns(host), "tc", "qdisc", "del", "dev", self._veth(host)[0], "root",
-             check=False)
+        inner, outer = self._veth(host)
+        for ns, dev in ((self.ns(host), inner), (self._switch(), outer)):
+            _run("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root", check=False)
 
     # -- processes -----------------------------------------------------------------------
 

@@ -142,6 +142,92 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     assert max(m.step for m in client.get_metric_history(run.info.run_id, "meta/grad_norm")) >= steps - 10
 
 
+def _ray_job(cluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``ray job ARGS`` from the client host, against the head's dashboard."""
+    return cluster.exec("client", ["ray", "job", *args, "--address", cluster.dashboard_url], timeout=timeout)
+
+
+def _submit(cluster, home: Path, *train_args: str) -> str:
+    """`groove train TRAIN_ARGS` submitted from the client without waiting; the job's id."""
+    env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(home)}})
+    r = _ray_job(cluster, "submit", "--no-wait", "--working-dir", str(ROOT), "--runtime-env-json", env_json,
+                 "--", "groove", "train", *train_args, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return re.search(r"raysubmit_\w+", r.stdout + r.stderr).group(0)
+
+
+def _wait_job(cluster, job_id: str, timeout: float) -> str:
+    """The job's final status (SUCCEEDED, FAILED, STOPPED), polled from the client host."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        r = _ray_job(cluster, "status", job_id)
+        found = re.search(r"(SUCCEEDED|FAILED|STOPPED)", r.stdout)
+        if found:
+            return found.group(1)
+        time.sleep(5)
+    raise AssertionError(f"job {job_id} did not end within {timeout:.0f} s")
+
+
+def _metric_steps(uri: str, experiment: str, key: str = "meta/loss") -> tuple[str, list[int]]:
+    from mlflow import MlflowClient
+
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id]) if exp else []
+    if not runs:
+        return "", []
+    (run,) = runs
+    return run.info.status, [m.step for m in client.get_metric_history(run.info.run_id, key)]
+
+
+@pytest.mark.slow
+def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continues_it(cluster):
+    """The head's link down (a submitted job's driver runs on the head) for 75 s: past the
+    head's node timeout (about 12 s here) and the workers' GCS reconnect timeout (Ray's
+    60 s), so both servers' nodes are lost to the run. Then the link comes back and a
+    supervisor starts the servers' nodes again. The job ends or goes on as docs/cluster.md
+    says; where it ended, `groove train --resume latest` continues it from its last
+    checkpoint. Either way the run ends FINISHED with every meta-step logged once."""
+    steps, experiment = 30, "driver-cut"
+    home = cluster.root / "home-driver-cut"
+    uri = f"sqlite:///{cluster.root / 'driver-cut.db'}"
+    common = ["--preset", "smoke", "--address", "auto", "--num-learners", "2", "--experiment", experiment,
+              "--tracking-uri", uri, "-o", f"max_steps={steps}", "-o", "metatest_every=0", "-o", "checkpoint_every=5"]
+    job = _submit(cluster, home, *common)
+    deadline = time.time() + 600
+    while max(_metric_steps(uri, experiment)[1], default=0) < 8:
+        assert time.time() < deadline, "the run did not reach step 8"
+        time.sleep(2)
+    cluster.cut("head")
+    t_cut = time.time()
+    time.sleep(75)
+    cluster.mend("head")
+    at_mend = max(_metric_steps(uri, experiment)[1], default=0)
+    for host in cluster.workers:  # as a supervisor would: the servers' nodes started again
+        cluster.kill_host(host)
+    time.sleep(1)
+    for host in cluster.workers:
+        cluster.start_worker(host)
+    cluster.wait_for(3)
+    whole_s = time.time() - t_cut
+    status = _wait_job(cluster, job, timeout=900)
+    resumed = None
+    if status != "SUCCEEDED":
+        resumed = _submit(cluster, home, "--resume", "latest", *common)
+        assert _wait_job(cluster, resumed, timeout=900) == "SUCCEEDED", _ray_job(cluster, "logs", resumed).stdout[-3000:]
+    run_status, logged = _metric_steps(uri, experiment)
+    assert run_status == "FINISHED"
+    assert sorted(logged) == list(range(1, steps + 1))  # every step once: nothing lost, nothing twice
+    logs = _ray_job(cluster, "logs", resumed or job).stdout
+    assert "Traceback" not in logs
+    how = ""
+    if resumed:
+        found = re.search(r"resumed at meta-step \d+", logs)
+        how = f"; `--resume latest` continued it ({found.group(0) if found else 'no resume line'})"
+    print(f"\nhead cut for 75 s, the run at step {at_mend} when it came back: the first job {status}{how}; "
+          f"the servers' nodes were back {whole_s:.0f} s after the cut; all {steps} steps logged once")
+
+
 @pytest.fixture(scope="module")
 def tracked_cluster():
     """The same recipe with a fifth host, ``mlflow``: PostgreSQL and an MLflow tracking

@@ -1,0 +1,145 @@
+"""Step time and the coordinator's traffic of a run across hosts (the network namespaces of
+`deploy/ray/netns_cluster.py`), by learner count and link speed; one JSON line per figure.
+As root:
+
+    python benchmarks/netns_links.py [--learners 2,8,16] [--rates 10gbit,1gbit] [--steps 16]
+                                     [--slow-link 20] [--keep DIR]
+
+Every run is `groove train` submitted with `ray job submit` from the client host, as
+`docs/cluster.md` tells a user to: the smoke preset's small shapes, but the paper's η (LSTM
+256, a 1.09 MB meta-gradient), one lifetime per learner, learners spread over the two
+simulated eight-GPU servers (one declared GPU each). The runs share one JAX compilation
+cache, and the first run fills it, so later runs load their compiles instead of paying them.
+
+1. The slow link (``--slow-link MS``, 0 to skip): 2 learners with every link unslowed, then
+   the same run with the head's link at MS ms and 1 Gbit/s (`NetnsCluster.slow`), one after
+   the other in this invocation. Where the kernel has no netem (a delay needs it), the
+   head's link gets the rate alone, and a line says so.
+2. Aggregation: for each rate, every host's link at that rate (a token bucket, no delay),
+   for each learner count.
+
+Figures per run, medians over the steps after the first three (compiles and first
+transfers): ``netns_step_s`` (the coordinator's time/step_s), ``netns_gather_s`` (its
+time/gather_s: waiting for the learners' summaries), ``netns_bytes_received`` (its
+coordinator/bytes_received per step), and the job's wall time ``netns_job_s``. The hosts are
+namespaces of one machine, so compute is shared by every learner: what the figures separate
+is the time the links add, not what a real network of eight-GPU servers would give.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from env_throughput import emit  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+WARMUP_STEPS = 3  # compiles, the first η transfer and the first levels
+
+
+def _netns_cluster():
+    spec = importlib.util.spec_from_file_location("netns_cluster", ROOT / "deploy" / "ray" / "netns_cluster.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def submit(cluster, home: Path, label: str, learners: int, steps: int, timeout: float) -> float:
+    """One run, submitted from the client host and waited for; its job wall seconds."""
+    env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(home)}})
+    cmd = ["ray", "job", "submit", "--address", cluster.dashboard_url, "--working-dir", str(ROOT),
+           "--runtime-env-json", env_json, "--", "groove", "train", "--preset", "smoke", "--address", "auto",
+           "--num-learners", str(learners), "--experiment", label, "-o", f"num_lifetimes={learners}",
+           "-o", "lifetimes_per_learner=1", "-o", "lpg.hidden=256", "-o", "lpg.cell=lstm",
+           "-o", f"max_steps={steps}", "-o", "metatest_every=0", "-o", f"checkpoint_every={steps}",
+           "-o", "top_levels=0"]
+    t = time.time()
+    job = cluster.popen("client", cmd, log=label, cwd=str(ROOT))
+    code = job.wait(timeout=timeout)
+    if code != 0:
+        tail = (cluster.root / f"{label}.log").read_text(errors="replace")[-2000:]
+        raise SystemExit(f"run {label} exited {code}:\n{tail}")
+    return time.time() - t
+
+
+def run_figures(home: Path, label: str) -> dict:
+    """The medians of one run's per-step figures, from its MLflow store (a sqlite file on
+    the shared disk: read as a file, no network)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
+    (run,) = client.search_runs([client.get_experiment_by_name(label).experiment_id])
+    out = {}
+    for key, name in (("time/step_s", "step_s"), ("time/gather_s", "gather_s"),
+                      ("coordinator/bytes_received", "bytes_received"), ("coordinator/eta_bytes_sent", "eta_bytes")):
+        values = [m.value for m in client.get_metric_history(run.info.run_id, key) if m.step > WARMUP_STEPS]
+        out[name] = statistics.median(values) if values else float("nan")
+    out["status"] = run.info.status
+    return out
+
+
+def measure(cluster, home: Path, label: str, learners: int, steps: int, links: dict) -> None:
+    wall = submit(cluster, home, label, learners, steps, timeout=3600)
+    got = run_figures(home, label)
+    config = {"learners": learners, "steps": steps, "links": links, "eta_bytes": got["eta_bytes"],
+              "status": got["status"], "warmup_steps_dropped": WARMUP_STEPS}
+    emit("netns_step_s", round(got["step_s"], 4), "s", **config)
+    emit("netns_gather_s", round(got["gather_s"], 4), "s", **config)
+    emit("netns_bytes_received", got["bytes_received"], "bytes", **config)
+    emit("netns_job_s", round(wall, 1), "s", **config)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--learners", default="2,8,16")
+    p.add_argument("--rates", default="10gbit,1gbit")
+    p.add_argument("--steps", type=int, default=16)
+    p.add_argument("--slow-link", type=float, default=20.0, help="the head's delay in ms (0: skip)")
+    p.add_argument("--keep", help="the cluster's root (its logs, the runs' stores); a temporary one by default")
+    args = p.parse_args()
+    netns = _netns_cluster()
+    why = netns.NetnsCluster.available()
+    if why:
+        raise SystemExit(f"netns_links: {why}")
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="grvbn-", dir="/tmp"))
+    root.mkdir(parents=True, exist_ok=True)
+    cluster = netns.NetnsCluster(name="grvbn", root=root)
+    home = root / "home"  # one GROOVE_HOME: one compilation cache and one store for every run
+    cluster.down()
+    try:
+        cluster.up()
+        hosts = ["head", *cluster.workers]
+        if args.slow_link > 0:
+            measure(cluster, home, "unslowed-2", 2, args.steps, {})
+            delay = args.slow_link if cluster.has_netem() else 0.0
+            if not delay:
+                print(json.dumps({"figure": "netns_slow_link_delay", "skipped": "this kernel has no netem qdisc: "
+                                  "the head's link is slowed to 1 Gbit/s without the delay"}), flush=True)
+            cluster.slow("head", delay, "1gbit")
+            measure(cluster, home, "slow-head-2", 2, args.steps, {"head": f"{delay:g}ms 1gbit"})
+            cluster.unslow("head")
+        for rate in args.rates.split(","):
+            for host in hosts:
+                cluster.slow(host, 0, rate)
+            for n in (int(x) for x in args.learners.split(",")):
+                measure(cluster, home, f"{rate}-{n}", n, args.steps, {h: rate for h in hosts})
+            for host in hosts:
+                cluster.unslow(host)
+    finally:
+        cluster.down()
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+    print(json.dumps({"done": "netns_links", "pid": os.getpid()}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
