@@ -3,7 +3,7 @@
 As root:
 
     python benchmarks/netns_links.py [--learners 2,8,16] [--rates 10gbit,1gbit] [--steps 16]
-                                     [--slow-link 20] [--keep DIR]
+                                     [--slow-link 20] [--reduce per-node|flat|both] [--keep DIR]
 
 Every run is `groove train` submitted with `ray job submit` from the client host, as
 `docs/cluster.md` tells a user to: the smoke preset's small shapes, but the paper's η (LSTM
@@ -16,7 +16,9 @@ cache, and the first run fills it, so later runs load their compiles instead of 
    the other in this invocation. Where the kernel has no netem (a delay needs it), the
    head's link gets the rate alone, and a line says so.
 2. Aggregation: for each rate, every host's link at that rate (a token bucket, no delay),
-   for each learner count.
+   for each learner count; with ``--reduce both``, each run twice, one after the other:
+   every learner's gradient sent to the coordinator (``reduce_per_node=false``), then each
+   server's learners' gradients added on the server first (the default).
 
 Figures per run, medians over the steps after the first three (compiles and first
 transfers): ``netns_step_s`` (the coordinator's time/step_s), ``netns_gather_s`` (its
@@ -53,7 +55,7 @@ def _netns_cluster():
     return module
 
 
-def submit(cluster, home: Path, label: str, learners: int, steps: int, timeout: float) -> float:
+def submit(cluster, home: Path, label: str, learners: int, steps: int, timeout: float, per_node: bool) -> float:
     """One run, submitted from the client host and waited for; its job wall seconds."""
     env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(home)}})
     cmd = ["ray", "job", "submit", "--address", cluster.dashboard_url, "--working-dir", str(ROOT),
@@ -61,7 +63,7 @@ def submit(cluster, home: Path, label: str, learners: int, steps: int, timeout: 
            "--num-learners", str(learners), "--experiment", label, "-o", f"num_lifetimes={learners}",
            "-o", "lifetimes_per_learner=1", "-o", "lpg.hidden=256", "-o", "lpg.cell=lstm",
            "-o", f"max_steps={steps}", "-o", "metatest_every=0", "-o", f"checkpoint_every={steps}",
-           "-o", "top_levels=0"]
+           "-o", "top_levels=0", "-o", f"reduce_per_node={str(per_node).lower()}"]
     t = time.time()
     job = cluster.popen("client", cmd, log=label, cwd=str(ROOT))
     code = job.wait(timeout=timeout)
@@ -80,6 +82,7 @@ def run_figures(home: Path, label: str) -> dict:
     (run,) = client.search_runs([client.get_experiment_by_name(label).experiment_id])
     out = {}
     for key, name in (("time/step_s", "step_s"), ("time/gather_s", "gather_s"),
+                      ("coordinator/gradients_received", "gradients"),
                       ("coordinator/bytes_received", "bytes_received"), ("coordinator/eta_bytes_sent", "eta_bytes")):
         values = [m.value for m in client.get_metric_history(run.info.run_id, key) if m.step > WARMUP_STEPS]
         out[name] = statistics.median(values) if values else float("nan")
@@ -87,14 +90,16 @@ def run_figures(home: Path, label: str) -> dict:
     return out
 
 
-def measure(cluster, home: Path, label: str, learners: int, steps: int, links: dict) -> None:
-    wall = submit(cluster, home, label, learners, steps, timeout=3600)
+def measure(cluster, home: Path, label: str, learners: int, steps: int, links: dict, per_node: bool = True) -> None:
+    label += "-per-node" if per_node else "-flat"
+    wall = submit(cluster, home, label, learners, steps, timeout=3600, per_node=per_node)
     got = run_figures(home, label)
-    config = {"learners": learners, "steps": steps, "links": links, "eta_bytes": got["eta_bytes"],
-              "status": got["status"], "warmup_steps_dropped": WARMUP_STEPS}
+    config = {"learners": learners, "steps": steps, "links": links, "reduce_per_node": per_node,
+              "eta_bytes": got["eta_bytes"], "status": got["status"], "warmup_steps_dropped": WARMUP_STEPS}
     emit("netns_step_s", round(got["step_s"], 4), "s", **config)
     emit("netns_gather_s", round(got["gather_s"], 4), "s", **config)
     emit("netns_bytes_received", got["bytes_received"], "bytes", **config)
+    emit("netns_gradients_received", got["gradients"], "", **config)
     emit("netns_job_s", round(wall, 1), "s", **config)
 
 
@@ -104,8 +109,11 @@ def main() -> None:
     p.add_argument("--rates", default="10gbit,1gbit")
     p.add_argument("--steps", type=int, default=16)
     p.add_argument("--slow-link", type=float, default=20.0, help="the head's delay in ms (0: skip)")
+    p.add_argument("--reduce", choices=("per-node", "flat", "both"), default="per-node",
+                   help="where the servers' gradients are added (both: each run twice, flat first)")
     p.add_argument("--keep", help="the cluster's root (its logs, the runs' stores); a temporary one by default")
     args = p.parse_args()
+    modes = {"per-node": (True,), "flat": (False,), "both": (False, True)}[args.reduce]
     netns = _netns_cluster()
     why = netns.NetnsCluster.available()
     if why:
@@ -131,7 +139,8 @@ def main() -> None:
             for host in hosts:
                 cluster.slow(host, 0, rate)
             for n in (int(x) for x in args.learners.split(",")):
-                measure(cluster, home, f"{rate}-{n}", n, args.steps, {h: rate for h in hosts})
+                for per_node in modes:
+                    measure(cluster, home, f"{rate}-{n}", n, args.steps, {h: rate for h in hosts}, per_node)
             for host in hosts:
                 cluster.unslow(host)
     finally:

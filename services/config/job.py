@@ -58,6 +58,10 @@ class TrainJobConfig(MetaTrainConfig):
     # the driver's loop they are trained in-process). More of them when levels end
     # faster than one can train their antagonists (`scorer/waits` in the metrics).
     num_scorers: int = 1
+    # Learners that share a node (a server) add their gradients there first, so the
+    # coordinator receives one meta-gradient per server instead of one per learner
+    # (the same mean: sums and row counts are added). Nodes other than the driver's only.
+    reduce_per_node: bool = True
     max_steps: int = 1000  # meta-steps in the whole run (a resumed run counts from 0)
     checkpoint_every: int = 50  # meta-steps between checkpoints (also at 0, the end, Ctrl-C)
     checkpoints_to_keep: int = 3

@@ -41,7 +41,7 @@ import jax
 import numpy as np
 import ray
 
-from services.training import placement
+from services.training import placement, summaries
 
 
 MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
@@ -103,6 +103,20 @@ def kill(actor) -> None:
         pass
 
 
+@ray.remote(num_cpus=0, max_retries=0)
+def reduce_on_node(refs: list) -> tuple[list, tuple | None]:
+    """`summaries.reduce` of the learners' answers ``refs`` (in a list, so Ray hands them
+    over unresolved), run on their node: each is fetched there from shared memory, and a
+    learner lost meanwhile is answered as None."""
+    got = []
+    for ref in refs:
+        try:
+            got.append(ray.get(ref))
+        except lost_errors():
+            got.append(None)
+    return summaries.reduce(got)
+
+
 class Workers:
     """N learner actors of ``per_learner`` rows each and one buffer actor, with what their
     recovery needs: the last checkpoint's buffer and cache (``saved``, in the object store),
@@ -130,6 +144,7 @@ class Workers:
         self.next_id = 0
         self.buffer_stats: dict = {}
         self.saved, self.saved_step = None, -1
+        self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, the node it was found on)
 
     @property
     def num_rows(self) -> int:
@@ -192,6 +207,56 @@ class Workers:
         calls = [lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts) for lr in self.learners]
         self.restarts = None
         return calls
+
+    def gather(self, refs: list, per_node: bool) -> tuple[dict, list]:
+        """The learners' answers to a meta-step (``refs``: their summaries) as ``({learner
+        index: its summary without its gradient}, [(gradient, rows), ...])``. With
+        ``per_node``, the learners that share a node other than the driver's have their
+        gradients added there first (`reduce_on_node`), so the coordinator receives one
+        gradient per such node. A learner lost is noted dead either way; a node's reduction
+        lost (its node, most likely) falls back to asking its learners one by one."""
+        groups = self._node_groups() if per_node else []
+        grouped = {i for _, members in groups for i in members}
+        direct = [i for i in range(len(refs)) if i not in grouped]
+        tasks = [(members, reduce_on_node.options(scheduling_strategy=placement.near_node(node)).remote(
+            [refs[i] for i in members])) for node, members in groups]
+        got, parts = {}, []
+        for members, task in tasks:
+            try:
+                answered, part = ray.get(task)
+            except ray.exceptions.RayError:
+                direct += members
+                continue
+            for i, s in zip(members, answered):
+                if s is None:
+                    self.log.dead.add(i)
+                else:
+                    got[i] = s
+            if part is not None:
+                parts.append(part)
+        for i, s in self.answers_of(direct, [refs[i] for i in direct]).items():
+            got[i], part = summaries.split(s)
+            parts.append(part)
+        return got, parts
+
+    def _node_groups(self) -> list[tuple[str, list[int]]]:
+        """``[(node, learner indices)]`` of the nodes other than the driver's that hold more
+        than one learner. A learner's node is asked once per actor (again after a replace or a
+        move); one that does not answer is left out (`answers_of` then finds it dead)."""
+        stale = [i for i, lr in enumerate(self.learners) if self._node_of.get(i, (None,))[0] is not lr]
+        asked = [(i, self.learners[i], self.learners[i].node.remote()) for i in stale]
+        for i, actor, ref in asked:
+            try:
+                self._node_of[i] = (actor, ray.get(ref))
+            except lost_errors():  # its meta-step's answer will say it is lost
+                pass
+        here = placement.driver_node()
+        by_node: dict[str, list[int]] = {}
+        for i, lr in enumerate(self.learners):
+            actor, node = self._node_of.get(i, (None, None))
+            if actor is lr and node != here:
+                by_node.setdefault(node, []).append(i)
+        return [(node, members) for node, members in sorted(by_node.items()) if len(members) > 1]
 
     def answers(self, refs: list) -> dict:
         """``{learner index: its answer}`` for the learners that answered; the others are noted dead."""

@@ -69,6 +69,17 @@ def on_node(node_id: str):
     return NodeAffinitySchedulingStrategy(node_id, soft=False)
 
 
+def driver_node() -> str:
+    """The id of the Ray node this process (the driver) runs on."""
+    return ray.get_runtime_context().get_node_id()
+
+
+def near_node(node_id: str):
+    """Ray's strategy for a task best run on ``node_id``, beside the data it reads (soft:
+    elsewhere when that node is gone)."""
+    return NodeAffinitySchedulingStrategy(node_id, soft=True)
+
+
 def free_by_node() -> dict[str, dict[str, float]]:
     """``{node id: {resource: amount free now}}`` for each alive node of the connected
     cluster (a node that died but is not yet declared dead still counts)."""

@@ -123,10 +123,10 @@ class RayEngine:
         clock.tick("dispatch")
         w.wait()  # a replacement's fresh start, overlapped
         clock.tick("wait_previous")
-        answers = w.answers([summary for summary, _ in calls])
+        answers, parts = w.gather([summary for summary, _ in calls], self.job.reduce_per_node)
         clock.tick("gather")
         live = [answers[i] for i in sorted(answers)]
-        eta, opt_state, finite, out = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, live)
+        eta, opt_state, finite, out = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, parts, live)
         clock.tick("apply")
         dead, lost = w.dead_rows()
         ended = [calls[i][1] for i in sorted(answers) if answers[i]["ended"]]
@@ -144,6 +144,6 @@ class RayEngine:
         clock.tick("metrics")
         self.timings, time_metrics = summaries.timings(clock, live)
         out.update(time_metrics)
-        out.update(summaries.traffic(summaries.nbytes(sent), live, clock.phases["gather"]))
+        out.update(summaries.traffic(summaries.nbytes(sent), parts, live, clock.phases["gather"]))
         self.consistent = True
         return out

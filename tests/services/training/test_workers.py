@@ -233,3 +233,25 @@ def test_replacements_move_onto_a_node_that_joins_with_their_rows(workers, monke
     assert workers.log.learners_rejoined == rejoined + 1 and displaced[0] not in workers.displaced
     assert workers.rejoin() == 0  # nothing changed since
     assert workers.metrics(lost_rows=0, answered=2)["fault/learners_rejoined"] == rejoined + 1
+
+
+def test_learners_sharing_a_node_add_their_gradients_there_and_a_lost_one_is_noted(workers, monkeypatch):
+    """`gather` with ``per_node``: the learners of a node other than the driver's send one
+    gradient, their sum with their rows; one killed before it answers is noted dead and
+    adds neither. (One real node here, so the driver's node is given another name.)"""
+    import ray
+
+    from services.training import placement
+
+    workers.gather_lifetimes()  # whatever an earlier test left dead, replaced first
+    flat, flat_parts = workers.gather([s for s, _ in workers.step_learners(ray.put(1.5), None)], per_node=False)
+    assert sorted(flat) == [0, 1] and sorted(flat_parts) == [(1.5, 2), (1.5, 2)]
+    monkeypatch.setattr(placement, "driver_node", lambda: "the driver's own node")
+    got, parts = workers.gather([s for s, _ in workers.step_learners(ray.put(1.5), None)], per_node=True)
+    assert sorted(got) == [0, 1] and all("grad" not in s for s in got.values())
+    assert parts == [(3.0, 4)]  # one gradient for the node: 2 learners x 1.5, over their 4 rows
+    kill(workers.learners[1])
+    got, parts = workers.gather([s for s, _ in workers.step_learners(ray.put(1.5), None)], per_node=True)
+    assert sorted(got) == [0] and parts == [(1.5, 2)] and workers.log.dead == {1}
+    workers.gather_lifetimes()  # replaced, for the module's next test
+    assert not workers.log.dead
