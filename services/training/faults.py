@@ -209,12 +209,10 @@ class Workers:
         return calls
 
     def gather(self, refs: list, per_node: bool) -> tuple[dict, list]:
-        """The learners' answers to a meta-step (``refs``: their summaries) as ``({learner
-        index: its summary without its gradient}, [(gradient, rows), ...])``. With
-        ``per_node``, the learners that share a node other than the driver's have their
-        gradients added there first (`reduce_on_node`), so the coordinator receives one
-        gradient per such node. A learner lost is noted dead either way; a node's reduction
-        lost (its node, most likely) falls back to asking its learners one by one."""
+        """The learners' answers (``refs``) as ``({learner index: summary without gradient},
+        [(gradient, rows), ...])``. With ``per_node``, the learners sharing a node other than
+        the driver's add their gradients there first (`reduce_on_node`): one gradient per
+        such node. A lost learner is noted dead; a lost reduction asks its learners instead."""
         groups = self._node_groups() if per_node else []
         grouped = {i for _, members in groups for i in members}
         direct = [i for i in range(len(refs)) if i not in grouped]
