@@ -35,7 +35,7 @@ from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.phases import merge_ended
 from services.runtime.cluster import actor_env
 from services.runtime.devices import device_names
-from services.training import placement
+from services.training import faults, placement, summaries
 from services.training import scorers as sc
 
 
@@ -241,6 +241,24 @@ class LevelBufferWorker:
         return out
 
 
+class NodeReducer:
+    """One per server, beside its learners, adding their gradients (`faults.Workers.gather`).
+    An actor, not a task: as a zero-CPU task the reduction made a 16-learner step 4.4 s
+    instead of 1.1 s (`benchmarks/netns_links.py`), as if each task started a worker."""
+
+    def reduce(self, refs: list) -> tuple[list, tuple | None]:
+        """`summaries.reduce` of the learners' answers ``refs`` (in a list, so Ray hands them
+        over unresolved): each fetched here from the node's shared memory, a learner lost
+        meanwhile answered as None."""
+        got = []
+        for ref in refs:
+            try:
+                got.append(ray.get(ref))
+            except faults.lost_errors():
+                got.append(None)
+        return summaries.reduce(got)
+
+
 def learner_actor(use_gpu: bool, cpus: float):
     """`LearnerWorker` as a Ray actor with ``cpus`` CPUs (fractional, so more learners than
     cores can share a small machine) and, on GPU clusters, one GPU each. The CPU share is
@@ -256,3 +274,9 @@ def level_buffer_actor(cpus: float):
     """`LevelBufferWorker` as a Ray actor, on Ray's default placement (the driver's node
     while it has room: `services.training.placement`)."""
     return ray.remote(num_cpus=cpus, max_restarts=0, runtime_env={"env_vars": actor_env()})(LevelBufferWorker)
+
+
+def node_reducer(node: str):
+    """A `NodeReducer` on ``node`` (hard: it reads that node's shared memory, or nothing)."""
+    return ray.remote(num_cpus=0, max_restarts=0, runtime_env={"env_vars": actor_env()})(NodeReducer).options(
+        scheduling_strategy=placement.on_node(node)).remote()

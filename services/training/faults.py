@@ -103,20 +103,6 @@ def kill(actor) -> None:
         pass
 
 
-@ray.remote(num_cpus=0, max_retries=0)
-def reduce_on_node(refs: list) -> tuple[list, tuple | None]:
-    """`summaries.reduce` of the learners' answers ``refs`` (in a list, so Ray hands them
-    over unresolved), run on their node: each is fetched there from shared memory, and a
-    learner lost meanwhile is answered as None."""
-    got = []
-    for ref in refs:
-        try:
-            got.append(ray.get(ref))
-        except lost_errors():
-            got.append(None)
-    return summaries.reduce(got)
-
-
 class Workers:
     """N learner actors of ``per_learner`` rows each and one buffer actor, with what their
     recovery needs: the last checkpoint's buffer and cache (``saved``, in the object store),
@@ -124,11 +110,12 @@ class Workers:
     as its step commits). ``new_learner(i, cpus, node)`` and ``new_buffer(cpus)`` start actors
     (``cpus`` None: the run's own share; ``node`` None: wherever placement puts it, else that
     node's id). ``needs``: what one learner asks of a node (its CPUs, and GPUs when it has
-    them), for `rejoin`."""
+    them), for `rejoin`. ``new_reducer(node)`` starts a `actors.NodeReducer` on a node
+    (None: every learner's gradient goes to the coordinator)."""
 
     def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float,
-                 needs: dict | None = None):
-        self._new_learner, self._new_buffer = new_learner, new_buffer
+                 needs: dict | None = None, new_reducer=None):
+        self._new_learner, self._new_buffer, self._new_reducer = new_learner, new_buffer, new_reducer
         self.per_learner, self.cpu_share = per_learner, cpu_share
         self.needs = needs or {"CPU": cpu_share}
         self.displaced: set[int] = set()  # learners started as replacements: on whatever node had room
@@ -145,6 +132,7 @@ class Workers:
         self.buffer_stats: dict = {}
         self.saved, self.saved_step = None, -1
         self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, the node it was found on)
+        self._reducers: dict[str, object] = {}  # node -> its NodeReducer
 
     @property
     def num_rows(self) -> int:
@@ -196,7 +184,7 @@ class Workers:
         self.saved, self.saved_step = ray.put(buffer_and_cache), step
 
     def close(self) -> None:
-        for a in (*self.learners, self.buffer):
+        for a in (*self.learners, self.buffer, *self._reducers.values()):
             kill(a)
 
     # -- calls ----------------------------------------------------------------------------
@@ -211,18 +199,22 @@ class Workers:
     def gather(self, refs: list, per_node: bool) -> tuple[dict, list]:
         """The learners' answers (``refs``) as ``({learner index: summary without gradient},
         [(gradient, rows), ...])``. With ``per_node``, the learners sharing a node other than
-        the driver's add their gradients there first (`reduce_on_node`): one gradient per
+        the driver's add their gradients there first (`actors.NodeReducer`): one gradient per
         such node. A lost learner is noted dead; a lost reduction asks its learners instead."""
-        groups = self._node_groups() if per_node else []
+        groups = self._node_groups() if per_node and self._new_reducer is not None else []
         grouped = {i for _, members in groups for i in members}
         direct = [i for i in range(len(refs)) if i not in grouped]
-        tasks = [(members, reduce_on_node.options(scheduling_strategy=placement.near_node(node)).remote(
-            [refs[i] for i in members])) for node, members in groups]
+        for node, _ in groups:
+            if node not in self._reducers:
+                self._reducers[node] = self._new_reducer(node)
+        tasks = [(node, members, self._reducers[node].reduce.remote([refs[i] for i in members]))
+                 for node, members in groups]
         got, parts = {}, []
-        for members, task in tasks:
+        for node, members, task in tasks:
             try:
                 answered, part = ray.get(task)
-            except ray.exceptions.RayError:
+            except ray.exceptions.RayError:  # its node lost, most likely: a new one next time
+                kill(self._reducers.pop(node))
                 direct += members
                 continue
             for i, s in zip(members, answered):

@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 
-from services.training import faults
+from services.training import actors, faults
 
 PER_LEARNER = 2
 
@@ -112,7 +112,8 @@ def workers(ray_cluster):
         placed.append((i, node))
         return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
 
-    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1)
+    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1,
+                       new_reducer=actors.node_reducer)
     w.placed = placed
     w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=7, key=jax.random.PRNGKey(0))
     yield w
