@@ -61,7 +61,9 @@ class TrainJobConfig(MetaTrainConfig):
     # Learners that share a node (a server) add their gradients there first, so the
     # coordinator receives one meta-gradient per server instead of one per learner
     # (the same mean: sums and row counts are added). Nodes other than the driver's only.
-    reduce_per_node: bool = True
+    # Off by default: on the one-machine cluster of docs/cluster.md it cut the bytes 8x
+    # but made the step slower; turn it on where the coordinator's link is the limit.
+    reduce_per_node: bool = False
     max_steps: int = 1000  # meta-steps in the whole run (a resumed run counts from 0)
     checkpoint_every: int = 50  # meta-steps between checkpoints (also at 0, the end, Ctrl-C)
     checkpoints_to_keep: int = 3

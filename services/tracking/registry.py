@@ -25,6 +25,7 @@ read η from such a model.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 from pathlib import Path
@@ -32,6 +33,7 @@ from pathlib import Path
 import mlflow
 import mlflow.pyfunc
 import pydantic  # MLflow's own dependency
+from mlflow.utils.mlflow_tags import MLFLOW_MODEL_VERSIONS
 
 from groove_core.evaluation import suites
 from groove_core.portable import export_eta, load_eta
@@ -139,6 +141,10 @@ def _register(client, run_id: str, name: str, files, step: int, validation) -> d
             mv = client.create_model_version(name, source=info.model_uri, run_id=run_id, model_id=info.model_id,
                                              description=description,
                                              tags={**tags, "groove.alias_at_creation": alias})
+            # What the logged model's page reads to say it is registered and link the version:
+            # MLflow's own register_model sets it, create_model_version does not.
+            client.set_logged_model_tags(info.model_id, {
+                MLFLOW_MODEL_VERSIONS: json.dumps([{"name": name, "version": str(mv.version)}])})
             versions[eta_file] = mv.version
         client.set_registered_model_alias(name, alias, versions[eta_file])
         out[alias] = versions[eta_file]

@@ -3,6 +3,7 @@ meta-test of the current η on the run's validation levels runs as Ray tasks, it
 aggregate lands in the training run at that step, and the best validated checkpoint is
 kept however many later ones are written."""
 
+import json
 import math
 
 import pytest
@@ -80,6 +81,8 @@ def test_training_run_gets_metatest_points_at_their_steps(capsys, tmp_path):
         shown = {m.key: m.value for m in model.metrics if m.step == step}
         assert shown["validation/gridworld_iqm"] == scores[step]
         assert {m.step for m in model.metrics} == {step}
+        # Its page says it is registered and links this version (not "Model versions: None").
+        assert json.loads(model.tags["mlflow.modelVersions"]) == [{"name": "groove-eta", "version": str(version.version)}]
         assert f"meta-step {step} of run {run.info.run_id}: validation IQM {scores[step]:.3f}" in version.description
         assert "[95% CI n/a (1 seed)] over 2 levels" in version.description
         assert version.tags["groove.step"] == str(step)

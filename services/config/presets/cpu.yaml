@@ -1,4 +1,4 @@
-# The CPU learning configuration: meta-trains on an idle 2-core CPU in about 6 minutes
+# The CPU learning configuration: meta-trains on an idle 2-core CPU in about 14 minutes
 # (800 meta-steps) to an η that beats the untrained one on held-out levels (see
 # experiments/cpu_learning.py and the core issue's note). Small grids (≤ 6×6, ≤ 3
 # objects, short episodes) keep tabular tables and lifetimes cheap; an LSTM of 64 units
