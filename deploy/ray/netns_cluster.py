@@ -363,7 +363,11 @@ def main(argv=None) -> int:
         cmd = cmd[1:] if cmd[:1] == ["--"] else cmd
         return subprocess.call(["ip", "netns", "exec", c.ns(host), *cmd], env=c.env())
     elif args.action == "slow":
-        c.slow(args.rest[0], float(args.rest[1]), args.rest[2] if len(args.rest) > 2 else "1gbit")
+        try:
+            c.slow(args.rest[0], float(args.rest[1]), args.rest[2] if len(args.rest) > 2 else "1gbit")
+        except (RuntimeError, ValueError) as e:  # no netem here, or a rate tc cannot read
+            print(f"netns_cluster: {e}", file=sys.stderr)
+            return 1
     else:
         getattr(c, args.action)(args.rest[0])
     return 0
