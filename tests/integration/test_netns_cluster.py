@@ -144,7 +144,8 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
 
 def _ray_job(cluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     """``ray job ARGS`` from the client host, against the head's dashboard."""
-    return cluster.exec("client", ["ray", "job", *args, "--address", cluster.dashboard_url], timeout=timeout)
+    verb, *rest = args
+    return cluster.exec("client", ["ray", "job", verb, "--address", cluster.dashboard_url, *rest], timeout=timeout)
 
 
 def _submit(cluster, home: Path, *train_args: str) -> str:
@@ -161,14 +162,16 @@ def _wait_job(cluster, job_id: str, timeout: float) -> str:
     deadline = time.time() + timeout
     while time.time() < deadline:
         r = _ray_job(cluster, "status", job_id)
-        found = re.search(r"(SUCCEEDED|FAILED|STOPPED)", r.stdout)
+        found = re.search(r"\b(succeeded|failed|stopped)\b", r.stdout + r.stderr, re.IGNORECASE)
         if found:
-            return found.group(1)
+            return found.group(1).upper()
         time.sleep(5)
     raise AssertionError(f"job {job_id} did not end within {timeout:.0f} s")
 
 
-def _metric_steps(uri: str, experiment: str, key: str = "meta/loss") -> tuple[str, list[int]]:
+def _metric_steps(uri: str, experiment: str, key: str = "meta/skipped") -> tuple[str, list[int]]:
+    """The run's status and the steps of ``key`` (meta/skipped: logged at every step, also one
+    in which no learner answered and so no meta/loss exists)."""
     from mlflow import MlflowClient
 
     client = MlflowClient(uri)
@@ -188,16 +191,18 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
     supervisor starts the servers' nodes again. The job ends or goes on as docs/cluster.md
     says; where it ended, `groove train --resume latest` continues it from its last
     checkpoint. Either way the run ends FINISHED with every meta-step logged once."""
-    steps, experiment = 30, "driver-cut"
+    steps, experiment = 150, "driver-cut"  # long enough to be mid-run when the link goes (about 1 step/s)
     home = cluster.root / "home-driver-cut"
     uri = f"sqlite:///{cluster.root / 'driver-cut.db'}"
     common = ["--preset", "smoke", "--address", "auto", "--num-learners", "2", "--experiment", experiment,
               "--tracking-uri", uri, "-o", f"max_steps={steps}", "-o", "metatest_every=0", "-o", "checkpoint_every=5"]
     job = _submit(cluster, home, *common)
     deadline = time.time() + 600
-    while max(_metric_steps(uri, experiment)[1], default=0) < 8:
+    # Read from the job's log, not the store: opening the sqlite store while the job
+    # creates it races the job's own table creation.
+    while max(map(int, re.findall(rf"meta-step (\d+)/{steps}", _ray_job(cluster, "logs", job).stdout)), default=0) < 8:
         assert time.time() < deadline, "the run did not reach step 8"
-        time.sleep(2)
+        time.sleep(5)
     cluster.cut("head")
     t_cut = time.time()
     time.sleep(75)
@@ -218,6 +223,7 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
     run_status, logged = _metric_steps(uri, experiment)
     assert run_status == "FINISHED"
     assert sorted(logged) == list(range(1, steps + 1))  # every step once: nothing lost, nothing twice
+    without_learners = sorted(set(range(1, steps + 1)) - set(_metric_steps(uri, experiment, "meta/loss")[1]))
     logs = _ray_job(cluster, "logs", resumed or job).stdout
     assert "Traceback" not in logs
     how = ""
@@ -225,7 +231,8 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
         found = re.search(r"resumed at meta-step \d+", logs)
         how = f"; `--resume latest` continued it ({found.group(0) if found else 'no resume line'})"
     print(f"\nhead cut for 75 s, the run at step {at_mend} when it came back: the first job {status}{how}; "
-          f"the servers' nodes were back {whole_s:.0f} s after the cut; all {steps} steps logged once")
+          f"the servers' nodes were back {whole_s:.0f} s after the cut; all {steps} steps logged once, "
+          f"steps {without_learners} with no learner answering (skipped)")
 
 
 @pytest.fixture(scope="module")
