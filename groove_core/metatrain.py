@@ -225,13 +225,11 @@ class MetaTrainer:
         antagonists (`Curriculum.score_handed_out`, whose work depends on how many).
         The Ray engine runs the same pieces, each on the actor that holds its data."""
         state, (metrics, grad_norm, finite, ended, restarts, outcome), k_antagonist = self._step(state)
-        out = step_metrics.gradient(metrics, grad_norm, finite)
         half = self.curriculum.finish(state.buffer, restarts, outcome, jax.device_get(ended), k_antagonist)
         if half.refresh is not None:
             state = state.replace(cache=self.curriculum.score_handed_out(state.cache, half.refresh))
-        out.update(half.metrics)
-        out["lifetime/ended"] = half.evaluated
-        out.update(step_metrics.buffer(half.buffer))
+        out = step_metrics.of_step(step_metrics.gradient(metrics, grad_norm, finite), half.metrics, half.evaluated,
+                                   step_metrics.buffer(half.buffer), int(state.skipped_steps))
         return state, out
 
     def transitions_per_step(self) -> int:

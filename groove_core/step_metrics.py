@@ -50,6 +50,18 @@ def ended(ended, outcome: dict, has_antagonist: bool) -> dict:
     return out
 
 
+def of_step(gradient_figures: dict, ended_figures: dict, evaluated: int, buffer_figures: dict,
+            skipped_total: int) -> dict:
+    """The figures of one whole meta-step, put together in one place for both engines:
+    the meta-gradient's (`gradient`), the ended lifetimes' (`ended`, empty on a step where
+    none ended), the buffer's (`buffer`, and on Ray its scorers'), the count of lifetimes
+    evaluated and the run's refused meta-gradients so far (after this step's commit)."""
+    out = {**gradient_figures, **ended_figures, **buffer_figures}
+    out["lifetime/ended"] = int(evaluated)
+    out["meta/skipped_total"] = int(skipped_total)
+    return out
+
+
 def buffer(buffer: BufferState) -> dict:
     filled = np.asarray(buffer.filled)
     mean = float(np.asarray(buffer.scores)[filled].mean()) if filled.any() else float("nan")

@@ -48,7 +48,6 @@ class LocalEngine:
 
     def step(self) -> dict:
         self.state, metrics = self.trainer.step(self.state)
-        metrics["meta/skipped_total"] = int(self.state.skipped_steps)
         return metrics
 
     @property

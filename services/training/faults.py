@@ -35,58 +35,15 @@ composes the phases.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import numpy as np
 import ray
 
 from services.training import placement, summaries
+from services.training.fault_log import FaultLog
 
 
 MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
-
-
-@dataclasses.dataclass
-class FaultLog:
-    dead: set = dataclasses.field(default_factory=set)  # learners found dead, not yet replaced
-    learners_replaced: int = 0
-    learners_rejoined: int = 0  # replacements moved back onto a node that joined again
-    buffer_restores: int = 0
-    buffer_restored_from: int = -1  # the checkpoint step of the last restore (-1: none)
-    lost_between: int = 0  # rows lost between steps (found by a snapshot), not yet reported
-    # Scorers are started by the buffer actor, which owns them: a buffer that dies takes
-    # the ones it started with it, and its successor counts from 0. This keeps the
-    # replacements the lost buffers had made, so the run's count only grows.
-    scorers_replaced_before: int = 0
-
-    def counts(self, buffer_stats: dict) -> dict:
-        """The run's fault counts so far, as a checkpoint keeps them for a resumed run."""
-        return {"learners_replaced": self.learners_replaced, "learners_rejoined": self.learners_rejoined,
-                "buffer_restores": self.buffer_restores,
-                "scorers_replaced": self.scorers_replaced_before + buffer_stats.get("scorer/replaced", 0)}
-
-    def load(self, counts: dict) -> None:
-        """Go on from a checkpoint's `counts` (none in a checkpoint of a fresh or older run)."""
-        self.learners_replaced = int(counts.get("learners_replaced", 0))
-        self.learners_rejoined = int(counts.get("learners_rejoined", 0))
-        self.buffer_restores = int(counts.get("buffer_restores", 0))
-        self.scorers_replaced_before = int(counts.get("scorers_replaced", 0))
-
-    def metrics(self, lost_rows: int, answered: int, buffer_stats: dict) -> dict:
-        lost_rows, self.lost_between = lost_rows + self.lost_between, 0
-        counts = self.counts(buffer_stats)
-        out = {
-            "scorer/replaced": counts["scorers_replaced"],
-            "fault/learners_replaced": self.learners_replaced,
-            "fault/learners_rejoined": self.learners_rejoined,
-            "fault/buffer_restores": self.buffer_restores,
-            "fault/lost_lifetimes": lost_rows,  # this step's, and those lost since the last
-            "fault/learners_answered": answered,  # learners whose gradient this step averaged
-        }
-        if self.buffer_restored_from >= 0:
-            out["fault/buffer_restored_from"] = self.buffer_restored_from
-        return out
 
 
 def lost_errors() -> tuple:
@@ -121,7 +78,8 @@ class Workers:
         self.displaced: set[int] = set()  # learners started as replacements: on whatever node had room
         self._nodes_seen: frozenset = frozenset()  # the alive nodes at the last `rejoin` look
         self.log = FaultLog()
-        self.learners = [new_learner(i, None, None) for i in range(num_learners)]
+        self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, its node id or the ref of the answer)
+        self.learners = [self._learner(i, None, None) for i in range(num_learners)]
         self.buffer = new_buffer(None)
         ray.get(self.buffer.ready.remote())
         self._replace_until_ready(range(num_learners))
@@ -131,7 +89,6 @@ class Workers:
         self.next_id = 0
         self.buffer_stats: dict = {}
         self.saved, self.saved_step = None, -1
-        self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, the node it was found on)
         self._reducers: dict[str, object] = {}  # node -> its NodeReducer
 
     @property
@@ -174,7 +131,7 @@ class Workers:
             cpus = placement.replacement_share(len(todo), self.cpu_share) if todo else None
             for i in todo:
                 kill(self.learners[i])
-                self.learners[i] = self._new_learner(i, cpus, None)
+                self.learners[i] = self._learner(i, cpus, None)
                 self.log.learners_replaced += 1
                 self.log.dead.discard(i)
                 self.displaced.add(i)
@@ -229,22 +186,39 @@ class Workers:
             parts.append(part)
         return got, parts
 
-    def _node_groups(self) -> list[tuple[str, list[int]]]:
-        """``[(node, learner indices)]`` of the nodes other than the driver's that hold more
-        than one learner. A learner's node is asked once per actor (again after a replace or a
-        move); one that does not answer is left out (`answers_of` then finds it dead)."""
-        stale = [i for i, lr in enumerate(self.learners) if self._node_of.get(i, (None,))[0] is not lr]
-        asked = [(i, self.learners[i], self.learners[i].node.remote()) for i in stale]
-        for i, actor, ref in asked:
-            try:
-                self._node_of[i] = (actor, ray.get(ref))
-            except lost_errors():  # its meta-step's answer will say it is lost
-                pass
-        here = placement.driver_node()
-        by_node: dict[str, list[int]] = {}
+    def _learner(self, i: int, cpus, node):
+        """A new learner actor for index ``i``, its node asked at once: actor calls run in
+        order, so the answer comes before its first meta-step's and no look-up (`learner_nodes`)
+        ever waits behind a step."""
+        actor = self._new_learner(i, cpus, node)
+        self._node_of[i] = (actor, actor.node.remote())
+        return actor
+
+    def learner_nodes(self) -> dict[int, str]:
+        """``{learner index: its node id}`` of the current learners, each asked once per actor
+        (`_learner`); a learner lost before it answered is left out and noted dead."""
+        out = {}
         for i, lr in enumerate(self.learners):
             actor, node = self._node_of.get(i, (None, None))
-            if actor is lr and node != here:
+            if actor is not lr:  # a move that failed left the old actor in place
+                actor, node = lr, lr.node.remote()
+            if isinstance(node, ray.ObjectRef):
+                try:
+                    node = ray.get(node)
+                except lost_errors():
+                    self.log.dead.add(i)
+                    continue
+                self._node_of[i] = (actor, node)
+            out[i] = node
+        return out
+
+    def _node_groups(self) -> list[tuple[str, list[int]]]:
+        """``[(node, learner indices)]`` of the nodes other than the driver's that hold more
+        than one learner."""
+        here = placement.driver_node()
+        by_node: dict[str, list[int]] = {}
+        for i, node in self.learner_nodes().items():
+            if node != here:
                 by_node.setdefault(node, []).append(i)
         return [(node, members) for node, members in sorted(by_node.items()) if len(members) > 1]
 
@@ -328,7 +302,7 @@ class Workers:
         cpus = placement.replacement_share(len(dead), self.cpu_share)
         for i in dead:
             kill(self.learners[i])
-            self.learners[i] = self._new_learner(i, cpus, None)
+            self.learners[i] = self._learner(i, cpus, None)
             self.pending.append((i, self.learners[i].start_fresh.remote(restarts)))
             self.log.learners_replaced += 1
             self.log.dead.discard(i)
@@ -357,7 +331,7 @@ class Workers:
         self._nodes_seen = frozenset(free)
         self.flush_restarts()
         self.wait()
-        where = self.answers([lr.node.remote() for lr in self.learners])
+        where = self.learner_nodes()
         moved = 0
         for node in sorted(set(free) - set(where.values())):
             room = min(placement.units(free[node].get(k, 0.0)) // placement.units(v)
@@ -374,7 +348,7 @@ class Workers:
         except lost_errors():
             self.log.dead.add(i)
             return 0
-        new = self._new_learner(i, None, node)
+        new = self._learner(i, None, node)
         try:
             # Bounded: the node was seen with room, but it may go again, or fill, meanwhile.
             ray.get(new.set_lifetimes.remote(life), timeout=MOVE_TIMEOUT_S)

@@ -25,6 +25,7 @@ import jax
 import numpy as np
 import ray
 
+from groove_core import step_metrics
 from groove_core.metatrain import MetaTrainer, MetaTrainState, commit, trainer_for
 from services.config.job import TrainJobConfig
 from services.training import actors, faults, placement, scorers, summaries
@@ -36,8 +37,6 @@ class RayEngine:
     learners and the buffer live in a `faults.Workers`, which every call on them goes through."""
 
     def __init__(self, job: TrainJobConfig, use_gpu: bool = False):
-
-
         self.job = job
         self.trainer: MetaTrainer = trainer_for(job.global_core())
         n = job.num_learners
@@ -126,21 +125,19 @@ class RayEngine:
         answers, parts = w.gather([summary for summary, _ in calls], self.job.reduce_per_node)
         clock.tick("gather")
         live = [answers[i] for i in sorted(answers)]
-        eta, opt_state, finite, out = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, parts, live)
+        eta, opt_state, finite, gradient_figures = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, parts, live)
         clock.tick("apply")
         dead, lost = w.dead_rows()
         ended = [calls[i][1] for i in sorted(answers) if answers[i]["ended"]]
-        evaluated = 0
+        evaluated, ended_figures = 0, {}
         if ended or lost.size:
             report = w.curriculum(k_curriculum, k_antagonist, ended, dead, lost)
-            w.buffer_stats, evaluated = report["stats"], report["evaluated"]
-            out.update(report["metrics"])
+            w.buffer_stats, evaluated, ended_figures = report["stats"], report["evaluated"], report["metrics"]
             clock.tick("curriculum")
         self.held = commit(self.held, eta, opt_state, key, finite, evaluated)  # every part succeeded
         w.key = self.held.key
-        out.update(w.buffer_stats)
+        out = step_metrics.of_step(gradient_figures, ended_figures, evaluated, w.buffer_stats, self.skipped_total)
         out.update(w.metrics(int(lost.size), len(answers)))
-        out.update({"lifetime/ended": evaluated, "meta/skipped_total": self.skipped_total})
         clock.tick("metrics")
         self.timings, time_metrics = summaries.timings(clock, live)
         out.update(time_metrics)

@@ -261,7 +261,7 @@ def test_ray_learners_equal_the_single_process_run(smoke, store, trainer):
     run of 4 lifetimes: every discrete leaf (levels, ids, ages, buffer, cache, keys)
     exactly, floats up to the error of averaging."""
     uri, client = store
-    _, ckpt_a, _ = smoke
+    run_a, ckpt_a, _ = smoke
     code, out, err = train(
         "--preset", "smoke", "--tracking-uri", uri, "--num-learners", "2", "-o", "lifetimes_per_learner=2", "--max-steps", "3"
     )
@@ -281,6 +281,18 @@ def test_ray_learners_equal_the_single_process_run(smoke, store, trainer):
     assert int(a.state.lifetimes_ended) > 0  # lifetimes ended and restarted on the actors
     assert sorted(m.step for m in client.get_metric_history(run_id, "meta/loss")) == [1, 2, 3]
     assert client.get_run(run_id).data.params["num_learners"] == "2"
+    # Both engines return the step's figures from one assembly (`step_metrics.of_step`):
+    # the same keys, and the counts equal step by step (the Ray run adds its own fault,
+    # traffic, timing and scorer figures).
+    for key in ("lifetime/ended", "meta/skipped_total", "buffer/size", "lifetime/reported"):
+        local, ray_run = ({m.step: m.value for m in client.get_metric_history(r, key) if m.step <= 3}
+                          for r in (run_a, run_id))
+        assert local == ray_run and local, key
+    ray_keys = set(client.get_run(run_id).data.metrics)
+    for key in client.get_run(run_a).data.metrics:
+        if key.split("/")[0] in ("meta", "lifetime", "buffer") and any(
+                m.step <= 3 for m in client.get_metric_history(run_a, key)):
+            assert key in ray_keys, key
 
 
 def test_a_bare_console_run_is_quiet_and_ends_with_what_to_do_next(tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from services.training import actors, faults
+from services.training.fault_log import FaultLog
 
 PER_LEARNER = 2
 
@@ -50,7 +51,11 @@ class StandInLearner:
     def node(self):
         import ray
 
+        self.node_asks = getattr(self, "node_asks", 0) + 1
         return ray.get_runtime_context().get_node_id()
+
+    def asked(self):
+        return getattr(self, "node_asks", 0)
 
     def live(self):
         return self.ids, {"x": self.ids.astype(np.float32)}
@@ -203,7 +208,7 @@ def test_an_actor_lost_while_the_run_starts_is_replaced_and_loses_nothing(worker
 
 
 def test_counts_go_on_from_a_checkpoint():
-    log = faults.FaultLog()
+    log = FaultLog()
     log.load({"learners_replaced": 3, "learners_rejoined": 2, "buffer_restores": 1, "scorers_replaced": 2})
     want = {"learners_replaced": 3, "learners_rejoined": 2, "buffer_restores": 1, "scorers_replaced": 3}
     assert log.counts({"scorer/replaced": 1}) == want
@@ -256,3 +261,18 @@ def test_learners_sharing_a_node_add_their_gradients_there_and_a_lost_one_is_not
     assert sorted(got) == [0] and parts == [(1.5, 2)] and workers.log.dead == {1}
     workers.gather_lifetimes()  # replaced, for the module's next test
     assert not workers.log.dead
+
+
+def test_each_learner_is_asked_its_node_once_when_it_starts(workers):
+    """`learner_nodes` (what the per-server reduction and `rejoin` read): the node of every
+    current learner, asked when its actor started and never again, also for a replacement."""
+    import ray
+
+    workers.gather_lifetimes()
+    here = ray.get_runtime_context().get_node_id()
+    assert workers.learner_nodes() == {0: here, 1: here}
+    workers.learner_nodes()
+    kill(workers.learners[0])
+    workers.gather_lifetimes()  # learner 0 replaced by a new actor
+    assert workers.learner_nodes() == {0: here, 1: here}
+    assert [ray.get(lr.asked.remote()) for lr in workers.learners] == [1, 1]
