@@ -34,12 +34,13 @@ BIN = Path(sys.executable).parent
 class RayNodes:
     """The client side: ``RayNodes(root, {"node_a": 2, "node_b": 2}, head_cpus=0).start()``."""
 
-    def __init__(self, root: Path, workers: dict[str, float], head_cpus: float = 0):
+    def __init__(self, root: Path, workers: dict[str, float], head_cpus: float = 0,
+                 gpus: dict[str, float] | None = None):
         self.root = root
         self.token = root / "token"
         self.token.write_text(secrets.token_hex(32))
         self.token.chmod(0o600)
-        self.spec = {"head_cpus": head_cpus, "workers": workers}
+        self.spec = {"head_cpus": head_cpus, "workers": workers, "gpus": gpus or {}}  # gpus: node -> GPUs declared
         self.proc: subprocess.Popen | None = None
         self.address: str | None = None
         self.node_ids: dict[str, str] = {}
@@ -82,8 +83,8 @@ class RayNodes:
         """Remove node ``name`` as a crash would; returns the time (time.time()) of the kill."""
         return self._ask(op="kill", node=name)["at"]
 
-    def add(self, name: str, cpus: float) -> None:
-        self.node_ids[name] = self._ask(op="add", node=name, cpus=cpus)["id"]
+    def add(self, name: str, cpus: float, gpus: float = 0) -> None:
+        self.node_ids[name] = self._ask(op="add", node=name, cpus=cpus, gpus=gpus)["id"]
 
     def actors(self) -> list[dict]:
         """Every actor the cluster has had: ``class``, ``repr`` (the actor's ``__repr__``),
@@ -144,7 +145,8 @@ def _actors(cluster) -> list[dict]:
         a = gcs_pb2.ActorTableData.FromString(raw)
         rows.append({"class": a.class_name, "repr": a.repr_name, "node": a.address.node_id.hex(),
                      "state": gcs_pb2.ActorTableData.ActorState.Name(a.state), "pid": a.pid, "start_ms": a.start_time,
-                     "cpus": float(a.required_resources.get("CPU", 0.0))})
+                     "cpus": float(a.required_resources.get("CPU", 0.0)),
+                     "gpus": float(a.required_resources.get("GPU", 0.0))})
     return rows
 
 
@@ -153,15 +155,15 @@ def _serve(root: Path, spec: dict) -> None:
 
     from ray.cluster_utils import Cluster
 
-    def node_args(name, cpus):
-        return dict(num_cpus=cpus, resources={name: 1}, node_ip_address="127.0.0.1",
+    def node_args(name, cpus, gpus=0):
+        return dict(num_cpus=cpus, num_gpus=gpus, resources={name: 1}, node_ip_address="127.0.0.1",
                     object_store_memory=80 * 2**20)
 
     cluster = Cluster(initialize_head=True, head_node_args=dict(
         node_args("head", spec["head_cpus"]), include_dashboard=False, temp_dir=str(root / "ray")))
     nodes = {"head": cluster.head_node}
     for name, cpus in spec["workers"].items():  # started together, then waited for
-        nodes[name] = cluster.add_node(wait=False, **node_args(name, cpus))
+        nodes[name] = cluster.add_node(wait=False, **node_args(name, cpus, spec["gpus"].get(name, 0)))
     cluster.wait_for_nodes(timeout=120)
 
     def say(**reply):
@@ -181,7 +183,7 @@ def _serve(root: Path, spec: dict) -> None:
             cluster.remove_node(node, allow_graceful=False)  # its bookkeeping; nothing of it runs now
             say(at=at)
         elif cmd["op"] == "add":
-            nodes[cmd["node"]] = cluster.add_node(**node_args(cmd["node"], cmd["cpus"]))
+            nodes[cmd["node"]] = cluster.add_node(**node_args(cmd["node"], cmd["cpus"], cmd.get("gpus", 0)))
             say(id=nodes[cmd["node"]].node_id)
         elif cmd["op"] == "actors":
             say(actors=_actors(cluster))

@@ -194,11 +194,17 @@ class NetnsCluster:
             "--include-dashboard=true", f"--dashboard-host={self.address('head')}",
             f"--dashboard-port={DASHBOARD_PORT}", "--disable-usage-stats"])
 
-    def start_worker(self, host: str) -> None:
-        self.procs[host] = self.popen(host, [
-            str(BIN / "ray"), "start", "--block", f"--address={self.head_address}",
-            f"--node-ip-address={self.address(host)}", f"--num-gpus={self.gpus}", f"--num-cpus={self.cpus}",
-            f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats"])
+    def start_worker(self, host: str, supervised: bool = False) -> None:
+        """``ray start --block`` on ``host``, its output in ``root/<host>.log``; ``supervised``:
+        under `supervise.py`, which starts the node again whenever it ends and says so in one
+        line (its console: ``root/<host>-supervisor.log``; the node's output: ``root/<host>-node.log``)."""
+        node = [str(BIN / "ray"), "start", "--block", f"--address={self.head_address}",
+                f"--node-ip-address={self.address(host)}", f"--num-gpus={self.gpus}", f"--num-cpus={self.cpus}",
+                f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats"]
+        if supervised:
+            node = [sys.executable, str(Path(__file__).with_name("supervise.py")), "--log",
+                    str(self.root / f"{host}-node.log"), "--backoff", "2", "--", *node]
+        self.procs[host] = self.popen(host, node, log=f"{host}-supervisor" if supervised else None)
 
     # -- the tracking host ------------------------------------------------------------------
 

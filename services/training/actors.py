@@ -270,6 +270,13 @@ def learner_actor(use_gpu: bool, cpus: float):
                       runtime_env={"env_vars": actor_env()})(LearnerWorker)
 
 
+def holder_options() -> dict:
+    """`learner_actor`'s options for a *holder*: a learner that asks no GPU and runs JAX on
+    its CPU, to keep the rows of a learner whose replacement no GPU had room for, unstepped,
+    until a node with room joins (`faults.Workers`)."""
+    return {"num_gpus": 0, "runtime_env": {"env_vars": {**actor_env(), "JAX_PLATFORMS": "cpu"}}}
+
+
 def level_buffer_actor(cpus: float):
     """`LevelBufferWorker` as a Ray actor, on Ray's default placement (the driver's node
     while it has room: `services.training.placement`)."""

@@ -76,6 +76,9 @@ class Workers:
         self.per_learner, self.cpu_share = per_learner, cpu_share
         self.needs = needs or {"CPU": cpu_share}
         self.displaced: set[int] = set()  # learners started as replacements: on whatever node had room
+        # Learners whose replacement no node had a device for: their rows on a holder (a
+        # learner on a CPU, no GPU asked), not stepped, until a node with room joins.
+        self.held: set[int] = set()
         self._nodes_seen: frozenset = frozenset()  # the alive nodes at the last `rejoin` look
         self.log = FaultLog()
         self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, its node id or the ref of the answer)
@@ -148,8 +151,10 @@ class Workers:
 
     def step_learners(self, eta_ref, key) -> list[tuple]:
         """Every learner's meta-step on its rows, the waiting restarts applied first:
-        ``[(summary ref, Ended ref)]`` in learner order, not waited for."""
-        calls = [lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts) for lr in self.learners]
+        ``[(summary ref, Ended ref)]`` in learner order, not waited for; ``(None, None)`` for
+        a held learner (it is not stepped)."""
+        calls = [(None, None) if i in self.held else lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts)
+                 for i, lr in enumerate(self.learners)]
         self.restarts = None
         return calls
 
@@ -157,10 +162,11 @@ class Workers:
         """The learners' answers (``refs``) as ``({learner index: summary without gradient},
         [(gradient, rows), ...])``. With ``per_node``, the learners sharing a node other than
         the driver's add their gradients there first (`actors.NodeReducer`): one gradient per
-        such node. A lost learner is noted dead; a lost reduction asks its learners instead."""
+        such node. A lost learner is noted dead; a lost reduction asks its learners instead.
+        A held learner's ref is None: it has no answer."""
         groups = self._node_groups() if per_node and self._new_reducer is not None else []
         grouped = {i for _, members in groups for i in members}
-        direct = [i for i in range(len(refs)) if i not in grouped]
+        direct = [i for i in range(len(refs)) if i not in grouped and refs[i] is not None]
         for node, _ in groups:
             if node not in self._reducers:
                 self._reducers[node] = self._new_reducer(node)
@@ -186,11 +192,11 @@ class Workers:
             parts.append(part)
         return got, parts
 
-    def _learner(self, i: int, cpus, node):
-        """A new learner actor for index ``i``, its node asked at once: actor calls run in
-        order, so the answer comes before its first meta-step's and no look-up (`learner_nodes`)
-        ever waits behind a step."""
-        actor = self._new_learner(i, cpus, node)
+    def _learner(self, i: int, cpus, node, device: bool = True):
+        """A new learner actor for index ``i`` (a holder when not ``device``), its node asked at
+        once: actor calls run in order, so the answer comes before its first meta-step's and
+        no look-up (`learner_nodes`) ever waits behind a step."""
+        actor = self._new_learner(i, cpus, node, device)
         self._node_of[i] = (actor, actor.node.remote())
         return actor
 
@@ -218,7 +224,7 @@ class Workers:
         here = placement.driver_node()
         by_node: dict[str, list[int]] = {}
         for i, node in self.learner_nodes().items():
-            if node != here:
+            if node != here and i not in self.held:
                 by_node.setdefault(node, []).append(i)
         return [(node, members) for node, members in sorted(by_node.items()) if len(members) > 1]
 
@@ -298,15 +304,31 @@ class Workers:
     def replace(self, dead, restarts) -> None:
         """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
         (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
-        free now."""
-        cpus = placement.replacement_share(len(dead), self.cpu_share)
+        free now. Where the learners ask for GPUs and the nodes left have fewer free than
+        ``dead`` need, the rest start as holders (`held`): their rows fresh on a CPU, not
+        stepped: the run goes on with the learners that have a device (a lost server's eight
+        wait on holders for a server to come back)."""
         for i in dead:
-            kill(self.learners[i])
-            self.learners[i] = self._learner(i, cpus, None)
+            kill(self.learners[i])  # first, so that what they held may be free when counted
+        cpus = placement.replacement_share(len(dead), self.cpu_share)
+        room = self._device_room()
+        for n, i in enumerate(dead):
+            device = room is None or n < room
+            self.learners[i] = self._learner(i, cpus, None, device)
             self.pending.append((i, self.learners[i].start_fresh.remote(restarts)))
             self.log.learners_replaced += 1
             self.log.dead.discard(i)
-            self.displaced.add(i)
+            self.held.discard(i)
+            (self.displaced if device else self.held).add(i)
+
+    def _device_room(self) -> int | None:
+        """How many learners the nodes' free devices (the non-CPU part of ``needs``) hold
+        now; None when learners ask for no device (CPU shares shrink to fit instead)."""
+        devices = {k: placement.units(v) for k, v in self.needs.items() if k != "CPU" and placement.units(v) > 0}
+        if not devices:
+            return None
+        return sum(min(placement.units(f.get(k, 0.0)) // u for k, u in devices.items())
+                   for f in placement.free_by_node().values())
 
     def recover_learners(self) -> None:
         """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
@@ -318,27 +340,32 @@ class Workers:
         self.log.lost_between += int(lost.size)
 
     def rejoin(self) -> int:
-        """Between steps: move replacement learners onto nodes that hold none of the run's
-        learners, as many as each node's free resources hold at the run's share, with their
-        rows as they are. Looks only while there are replacements and only when the set of
-        alive nodes has changed since the last look (one GCS query a step, then). Returns
-        how many moved; a learner found dead meanwhile is left to the next step's recovery."""
-        if not self.displaced:
+        """Between steps: move held learners onto any node with room for them (nodes with
+        none of the run's learners first), and replacements onto nodes that hold none of the
+        run's learners, as many as each node's free resources hold at the run's share, with
+        their rows as they are. Looks at every step while a learner is held (a device may
+        have come free anywhere), else only while there are replacements and the set of
+        alive nodes has changed since the last look: one GCS query a step, then. Returns how
+        many moved; a learner found dead meanwhile is left to the next step's recovery."""
+        if not self.displaced and not self.held:
             return 0
         free = placement.free_by_node()
-        if frozenset(free) == self._nodes_seen:
+        if frozenset(free) == self._nodes_seen and not self.held:
             return 0
         self._nodes_seen = frozenset(free)
-        self.flush_restarts()
-        self.wait()
-        where = self.learner_nodes()
-        moved = 0
-        for node in sorted(set(free) - set(where.values())):
+        occupied = {node for i, node in self.learner_nodes().items() if i not in self.held}
+        plan: dict[int, str] = {}  # learner -> the node it moves to
+        for node in sorted(free, key=lambda n: (n in occupied, n)):
             room = min(placement.units(free[node].get(k, 0.0)) // placement.units(v)
                        for k, v in self.needs.items() if placement.units(v) > 0)
-            for i in sorted(self.displaced - self.log.dead)[:room]:
-                moved += self._move(i, node)
-        return moved
+            todo = sorted(self.held - self.log.dead) + (sorted(self.displaced - self.log.dead) if node not in occupied
+                                                         else [])
+            plan.update((i, node) for i in [i for i in todo if i not in plan][:room])
+        if not plan:
+            return 0
+        self.flush_restarts()
+        self.wait()
+        return sum(self._move(i, node) for i, node in plan.items() if i not in self.log.dead)
 
     def _move(self, i: int, node: str) -> int:
         """Learner ``i`` onto ``node``: its rows read, a new actor there given them, the old
@@ -358,6 +385,7 @@ class Workers:
         kill(self.learners[i])
         self.learners[i] = new
         self.displaced.discard(i)
+        self.held.discard(i)
         self.log.learners_rejoined += 1
         return 1
 
@@ -412,4 +440,4 @@ class Workers:
         return self.log.counts(self.buffer_stats)
 
     def metrics(self, lost_rows: int, answered: int) -> dict:
-        return self.log.metrics(lost_rows, answered, self.buffer_stats)
+        return {**self.log.metrics(lost_rows, answered, self.buffer_stats), "fault/learners_held": len(self.held)}

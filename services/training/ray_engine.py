@@ -47,10 +47,13 @@ class RayEngine:
         self.scorers = [scorers.start_scorer(job.global_core(), cpu_share) for _ in range(job.num_scorers)]
         ray.get([a.ready.remote() for a in self.scorers])
 
-        def new_learner(i: int, cpus: float | None, node: str | None):
-            cls = learner_cls if cpus is None else learner_cls.options(num_cpus=cpus)
+        def new_learner(i: int, cpus: float | None, node: str | None, device: bool = True):
+            opts = {} if cpus is None else {"num_cpus": cpus}
             if node is not None:  # a rejoin: onto the node that came back, or nowhere
-                cls = cls.options(scheduling_strategy=placement.on_node(node))
+                opts["scheduling_strategy"] = placement.on_node(node)
+            if not device:  # a holder of the rows of a learner that no GPU has room for (`faults`)
+                opts.update(actors.holder_options())
+            cls = learner_cls.options(**opts) if opts else learner_cls
             return cls.remote(job.global_core(), i * job.per_learner, job.per_learner)
 
         def new_buffer(cpus: float | None):
@@ -58,7 +61,8 @@ class RayEngine:
             return cls.remote(job.global_core(), self.scorers, cpu_share)
 
         needs = {"CPU": cpu_share, "GPU": 1.0} if use_gpu else {"CPU": cpu_share}
-        self.workers = faults.Workers(new_learner, new_buffer, n, job.per_learner, cpu_share, needs, actors.node_reducer)
+        self.workers = faults.Workers(new_learner, new_buffer, n, job.per_learner, cpu_share, needs,
+                                      actors.node_reducer)
         self._apply = jax.jit(self.trainer.apply_gradient)
         self.timings: dict[str, float] = {}  # seconds of the last step's phases
         self.consistent = True
@@ -125,7 +129,8 @@ class RayEngine:
         answers, parts = w.gather([summary for summary, _ in calls], self.job.reduce_per_node)
         clock.tick("gather")
         live = [answers[i] for i in sorted(answers)]
-        eta, opt_state, finite, gradient_figures = summaries.apply_summaries(self._apply, self.eta, self.held.opt_state, parts, live)
+        eta, opt_state, finite, gradient_figures = summaries.apply_summaries(
+            self._apply, self.eta, self.held.opt_state, parts, live)
         clock.tick("apply")
         dead, lost = w.dead_rows()
         ended = [calls[i][1] for i in sorted(answers) if answers[i]["ended"]]

@@ -68,28 +68,51 @@ def _alive(cluster) -> list[str]:
     return cluster.resources()["nodes"]
 
 
-def test_a_cut_server_is_declared_dead_and_rejoins_when_its_node_is_started_again(cluster):
-    w2 = cluster.address("w2")
-    cluster.cut("w2")
+def supervise(cluster, host: str) -> None:
+    """``host``'s node started again under deploy/ray/supervise.py, as a server's supervisor
+    runs it (its console: ``root/<host>-supervisor.log``)."""
+    address = cluster.address(host)
+    cluster.kill_host(host)
+    wait_until(lambda: address not in _alive(cluster), 60, f"{host}'s killed node was never declared dead")
+    cluster.start_worker(host, supervised=True)
+    wait_until(lambda: address in _alive(cluster), 120, f"{host}'s supervised node never joined")
+
+
+def wait_until(done, timeout: float, what: str) -> float:
+    """Polls ``done()`` each second; the seconds it took, or an AssertionError saying ``what``."""
     t0 = time.time()
+    while not done():
+        assert time.time() - t0 < timeout, what
+        time.sleep(1)
+    return time.time() - t0
+
+
+def supervisor_console(cluster, host: str) -> list[str]:
+    text = (cluster.root / f"{host}-supervisor.log").read_text(errors="replace")
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def test_a_cut_server_is_declared_dead_and_its_supervised_node_starts_again_with_one_line(cluster):
+    """w2's link cut until the head declares its node dead, then mended: the node finds it
+    was declared dead and ends, and its supervisor says so in one line (the raylet's own
+    output, stack dump and all, goes to the node's log) and starts it again; it joins."""
+    w2 = cluster.address("w2")
+    supervise(cluster, "w2")
+    cluster.cut("w2")
     try:
-        while w2 in _alive(cluster):
-            assert time.time() - t0 < 60, "the head never noticed the cut link"
-            time.sleep(1)
-        detect_s = time.time() - t0
+        detect_s = wait_until(lambda: w2 not in _alive(cluster), 60, "the head never noticed the cut link")
     finally:
         cluster.mend("w2")
-    # As a supervisor would: the cut host's node is started again, and it joins.
-    cluster.kill_host("w2")
-    time.sleep(1)
-    cluster.start_worker("w2")
-    t1 = time.time()
-    while w2 not in _alive(cluster):
-        assert time.time() - t1 < 120, "the restarted node never joined"
-        time.sleep(1)
-    rejoin_s = time.time() - t1
+    rejoin_s = wait_until(lambda: w2 in _alive(cluster), 180, "the supervised node never joined again")
     assert cluster.resources()["resources"]["GPU"] == 16.0
-    print(f"\ncut w2: declared dead after {detect_s:.1f} s; its restarted node joined in {rejoin_s:.1f} s")
+    console = supervisor_console(cluster, "w2")
+    ended = [line for line in console if "the node ended" in line]
+    assert len(ended) == 1 and all("supervise:" in line for line in console), console
+    assert not any("StackTrace" in line for line in console)
+    node_log = (cluster.root / "w2-node.log").read_text(errors="replace")
+    print(f"\ncut w2: declared dead after {detect_s:.1f} s; its supervised node joined again {rejoin_s:.1f} s after "
+          f"the link came back; the console's one line: {ended[0]!r}; the node's log has "
+          f"{node_log.count(chr(10))} lines{' with a stack dump' if 'StackTrace' in node_log else ''}")
 
 
 def logged_step(log: Path, steps: int) -> int:
@@ -344,3 +367,63 @@ out["steps"] = [m.step for m in client.get_metric_history(run.info.run_id, "meta
     assert sorted(got["steps"]) == list(range(1, steps + 1))  # every step once: nothing lost, nothing twice
     print(f"\ntracking host cut for 60 s from step {at}: the run reached step {during} meanwhile; "
           f"all {steps} steps in the store once")
+
+
+@pytest.mark.slow
+def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_starts_again(cluster):
+    """16 learners, 8 on each server (one declared GPU each), w2's node under its supervisor.
+    w2's link is cut for 30 s mid-run, past the head's node timeout: its node is declared
+    dead and its eight learners are lost. w1 has no GPU free, so their replacements are held
+    (their rows fresh on holders, not stepped) and the run goes on with w1's eight, counting
+    the lost rows. The link comes back; w2's node ends (declared dead), its supervisor says so
+    in one line and starts it again, and the eight move onto it with their rows: the run is
+    whole, 16 learners, each on its own GPU again. Prints the steps and seconds to detect the
+    loss and to be whole."""
+    from mlflow import MlflowClient
+
+    learners, steps, cut_s = 16, 60, 30
+    supervise(cluster, "w2")
+    uri = f"sqlite:///{cluster.root / 'mlflow16.db'}"
+    env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(cluster.root / "home16")}})
+    log = cluster.root / "job16cut.log"
+    job = cluster.popen("client", [
+        "ray", "job", "submit", "--address", cluster.dashboard_url, "--working-dir", str(ROOT),
+        "--runtime-env-json", env_json, "--", "groove", "train", "--preset", "smoke", "--address", "auto",
+        "--num-learners", str(learners), "--tracking-uri", uri, "-o", f"num_lifetimes={learners}",
+        "-o", "lifetimes_per_learner=1", "-o", f"max_steps={steps}", "-o", "metatest_every=0",
+        "-o", "checkpoint_every=20", "-o", "top_levels=0"], log="job16cut", cwd=str(ROOT))
+    cut_step = wait_for_step(job, log, steps, 10, timeout=2400)
+    cut_at = time.time()
+    cluster.cut("w2")
+    time.sleep(cut_s)
+    cluster.mend("w2")
+    mended_at = time.time()
+    assert job.wait(timeout=1800) == 0, log.read_text(errors="replace")[-3000:]
+    text = log.read_text(errors="replace")
+    assert "Traceback" not in text and "succeeded" in text
+    client = MlflowClient(uri)
+    (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5)
+    assert run.info.status == "FINISHED"
+    series = {k: {m.step: (m.value, m.timestamp / 1000) for m in client.get_metric_history(run.info.run_id, k)}
+              for k in ("meta/loss", "fault/learners_answered", "fault/learners_held", "fault/learners_rejoined",
+                        "fault/lost_lifetimes")}
+    answered = {s: v for s, (v, _) in series["fault/learners_answered"].items()}
+    assert sorted(series["meta/loss"]) == list(range(1, steps + 1))
+    assert max(v for v, _ in series["fault/learners_held"].values()) == learners // 2
+    short = [s for s, v in answered.items() if v < learners]
+    assert short and min(answered.values()) == learners // 2  # the run went on with w1's eight
+    whole = max(short) + 1
+    assert whole <= steps and all(answered[s] == learners for s in range(whole, steps + 1))
+    assert series["fault/learners_held"][steps][0] == 0 and series["fault/learners_rejoined"][steps][0] >= 8
+    assert sum(v for v, _ in series["fault/lost_lifetimes"].values()) >= learners // 2  # w2's rows, counted
+    console = supervisor_console(cluster, "w2")
+    assert len([line for line in console if "the node ended" in line]) == 1
+    assert not any("StackTrace" in line for line in console)
+    ts = {s: t for s, (_, t) in series["meta/loss"].items()}
+    held = min(s for s, (v, _) in series["fault/learners_held"].items() if v > 0)
+    figures = {"learners": learners, "steps": steps, "cut_s": cut_s, "cut_after_step": cut_step,
+               "held_at_step": held, "seconds_from_cut_to_held_step": round(ts[held] - cut_at, 1),
+               "whole_at_step": whole, "seconds_from_mend_to_whole_step": round(ts[whole] - mended_at, 1),
+               "steps_short": len(short), "lost_lifetimes": sum(v for v, _ in series["fault/lost_lifetimes"].values()),
+               "supervisor_line": next(line for line in console if "the node ended" in line)}
+    print("\nFIGURES " + json.dumps(figures))

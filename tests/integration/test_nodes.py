@@ -146,7 +146,8 @@ def whole_again(series: dict, fault: int) -> int:
     return max([fault] + [s + 1 for s in short])
 
 
-def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int, recovered: int, **extra) -> dict:
+def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int, recovered: int,
+                     nodes: str = "head 0 CPU + 2 workers x 2 CPU", **extra) -> dict:
     """Steps and seconds from the kill until the run is whole again (the end of step
     ``recovered``), and the seconds that cost beyond the run's own pace. Times are those
     of the steps' rows in MLflow (logged as each step ends), so they include what runs
@@ -167,7 +168,7 @@ def recovery_figures(name: str, series: dict, killed_at: float, fault_step: int,
     }
     config = {"test": name, "kill_after_step": kill_step, "fault_found_at_step": fault_step,
               "recovered_at_step": recovered, "learners": LEARNERS, "lifetimes_per_learner": PER_LEARNER,
-              "scorers": SCORERS, "nodes": "head 0 CPU + 2 workers x 2 CPU", "preset": "smoke"}
+              "scorers": SCORERS, "nodes": nodes, "preset": "smoke"}
     machine = f"{platform.machine()} cpus={os.cpu_count()} load1={os.getloadavg()[0]:.1f} jax={jax.__version__}"
     lines = [json.dumps({"figure": f"node_loss_{k}", "value": v, "config": config, "machine": machine})
              for k, v in figures.items()]
@@ -297,3 +298,47 @@ def test_replacements_move_onto_a_node_that_joins_and_the_run_is_spread_again(no
     recovery_figures("learner rejoins a node that joined", series, killed_at, replaced, rejoined,
                      steps_from_join_to_rejoin=rejoined - max(s for s, t in ts.items() if t <= joined_at),
                      seconds_from_join_to_rejoin=ts[rejoined] - joined_at)
+
+
+HELD_STEPS = 24
+
+
+@pytest.mark.slow  # its own cluster and a 24-step run, about 4 minutes here
+def test_a_gpu_server_lost_leaves_its_learner_held_until_a_server_with_a_free_gpu_joins(tmp_path):
+    """GPU learners, one on each of two one-GPU servers (JAX on their CPUs; Ray's GPUs are
+    declared). One server goes: no GPU is free on the nodes left, so its learner's
+    replacement starts as a holder (its rows fresh on a CPU, not stepped) and the run goes
+    on with one learner. A server with a free GPU joins; the held learner moves onto it
+    with its rows, and every step from then on has both learners."""
+    root = Path(tempfile.mkdtemp(prefix="groove-gpus-", dir="/tmp"))
+    cluster = RayNodes(root, {"cpus": 2, "gpu_a": 1, "gpu_b": 1}, head_cpus=0, gpus={"gpu_a": 1, "gpu_b": 1})
+    try:
+        cluster.start()
+        run = Train(cluster, tmp_path, steps=HELD_STEPS)
+        run.wait_step(KILL_AFTER)
+        killed_at = cluster.kill("gpu_b")
+        held = run.wait_metric("fault/learners_held", lambda m: m.value == 1)
+        deadline = time.time() + 120  # the holder may still be starting
+        while sorted(a["gpus"] for a in alive(cluster.actors()) if a["class"] == "LearnerWorker"
+                     and a["node"] != "gpu_b") != [0.0, 1.0]:  # the holder asks no GPU
+            assert time.time() < deadline, cluster.actors()
+            time.sleep(1)
+        cluster.add("gpu_c", 1, gpus=1)
+        joined_at = time.time()
+        series = run.finish()
+        last = {}  # each learner's newest actor (the run is over, so its actors are too)
+        for a in sorted(cluster.actors(), key=lambda a: a["start_ms"]):
+            if a["class"] == "LearnerWorker" and a["pid"]:
+                last[a["repr"]] = a
+    finally:
+        cluster.stop()
+        shutil.rmtree(root, ignore_errors=True)
+    answered = series["fault/learners_answered"]
+    rejoined = first_step(series, "fault/learners_rejoined", lambda v: v > 0)
+    assert all(answered[s][0] == 1 for s in range(held, rejoined))  # held: not stepped
+    assert all(answered[s][0] == LEARNERS for s in range(rejoined, HELD_STEPS + 1))
+    assert series["fault/learners_held"][HELD_STEPS][0] == 0
+    assert sorted((a["node"], a["gpus"]) for a in last.values()) == [("gpu_a", 1.0), ("gpu_c", 1.0)]
+    ts = {s: t for s, (_, t) in series["meta/loss"].items()}
+    recovery_figures("a held GPU learner moves onto a GPU server that joined", series, killed_at, held, rejoined,
+                     nodes="head 0 CPU + 2 CPU + 2 x (1 CPU, 1 GPU); then 1 CPU, 1 GPU", steps_held=rejoined - held, seconds_from_join_to_rejoin=ts[rejoined] - joined_at)

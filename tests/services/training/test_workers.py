@@ -113,7 +113,7 @@ def workers(ray_cluster):
     learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
     placed = []  # (learner index, node asked for) of every learner started
 
-    def new_learner(i, cpus, node):
+    def new_learner(i, cpus, node, device=True):
         placed.append((i, node))
         return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
 
@@ -276,3 +276,52 @@ def test_each_learner_is_asked_its_node_once_when_it_starts(workers):
     workers.gather_lifetimes()  # learner 0 replaced by a new actor
     assert workers.learner_nodes() == {0: here, 1: here}
     assert [ray.get(lr.asked.remote()) for lr in workers.learners] == [1, 1]
+
+
+def test_a_replacement_no_gpu_has_room_for_is_held_unstepped_until_a_node_with_room_joins(ray_cluster, monkeypatch):
+    """GPU learners (``needs`` has a GPU): a dead learner's replacement needs a free GPU. With
+    none free (the session cluster has none) it starts as a holder, its rows fresh and not
+    stepped: the step averages the others, `fault/learners_held` is 1. When a node with a
+    free GPU joins, the held learner moves there with its rows and is stepped again."""
+    import jax
+
+    from services.training import placement
+
+    ray = ray_cluster
+    learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
+    started = []  # (learner index, node asked for, with a device) of every learner started
+
+    def new_learner(i, cpus, node, device=True):
+        started.append((i, node, device))
+        return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
+
+    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1,
+                       needs={"CPU": 0.1, "GPU": 1.0})
+    try:
+        w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=0, key=jax.random.PRNGKey(0))
+        kill(w.learners[1])
+        calls = w.step_learners(ray.put(1.0), None)
+        got, _ = w.gather([s for s, _ in calls], per_node=False)
+        assert set(got) == {0} and w.log.dead == {1}
+        w.curriculum(None, None, [calls[0][1]], *w.dead_rows())
+        assert started[-1] == (1, None, False) and w.held == {1} and not w.displaced
+        w.wait()
+        held_ids = ray.get(w.learners[1].live.remote())[0].tolist()
+        assert ray.get(w.learners[1].lifetimes.remote())["fresh"] and held_ids == [w.next_id - 2, w.next_id - 1]
+        calls = w.step_learners(ray.put(1.0), None)
+        assert calls[1] == (None, None)  # not stepped
+        got, parts = w.gather([s for s, _ in calls], per_node=False)
+        assert set(got) == {0} and parts == [(1.0, PER_LEARNER)] and not w.log.dead
+        assert w.metrics(lost_rows=0, answered=1)["fault/learners_held"] == 1
+        w.curriculum(None, None, [calls[0][1]], *w.dead_rows())
+
+        here = ray.get(w.learners[0].node.remote())
+        monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}})
+        assert w.rejoin() == 0 and w.held == {1}  # no GPU anywhere yet
+        monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}, "joined": {"CPU": 1.0, "GPU": 8.0}})
+        assert w.rejoin() == 1 and started[-1] == (1, "joined", True) and not w.held
+        assert ray.get(w.learners[1].live.remote())[0].tolist() == held_ids  # moved with its rows
+        got, parts = w.gather([s for s, _ in w.step_learners(ray.put(1.0), None)], per_node=False)
+        assert set(got) == {0, 1} and w.metrics(lost_rows=0, answered=2)["fault/learners_held"] == 0
+    finally:
+        w.close()
