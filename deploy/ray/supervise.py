@@ -40,14 +40,23 @@ CAUSES = (
 )
 
 
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+# The prefixes of Ray's log lines: Python's ("2026-12-21 06:51:15,250\tERR scripts.py:1307 -- ")
+# and glog's ("[2026-12-21 06:41:02,120 C 4121 4121] (raylet) ").
+PREFIX = re.compile(r"^(\d{4}-\d\d-\d\d [\d:,.]+\s+\w+\s+\S+ -- |\[[^\]]*\]\s*(\([^)]*\)\s*)?)")
+
+
 def cause(text: str) -> str:
     """The line of a node's output that best says why it ended (the first match of the
-    most telling pattern), shortened; '' when none says."""
-    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    most telling pattern, with the line after it when it ends in a colon), without colours
+    or log prefixes, shortened; '' when none says."""
+    lines = [PREFIX.sub("", ANSI.sub("", line).strip()).strip() for line in text.splitlines()]
+    lines = [line for line in lines if line]
     for pattern in CAUSES:
-        for line in lines:
+        for n, line in enumerate(lines):
             if pattern.search(line):
-                line = re.sub(r"^\[[^\]]*\]\s*(\([^)]*\)\s*)?", "", line)  # glog's [time pid file:line] prefix
+                if line.endswith(":") and n + 1 < len(lines):
+                    line = f"{line} {lines[n + 1]}"
                 return line if len(line) <= 160 else line[:157] + "..."
     return ""
 

@@ -62,8 +62,11 @@ def test_a_node_that_dies_is_said_in_one_line_and_started_again_then_stopped_by_
 
 def test_cause_prefers_the_line_that_says_why():
     assert supervise.cause(DUMP).startswith("node_manager.cc:1071: Check failed: false [NodeManager] Raylet 3f9a was")
-    assert supervise.cause("Some Ray subprocesses exited unexpectedly:\n  raylet [exit code=1]\n") == (
-        "Some Ray subprocesses exited unexpectedly:")
+    # `ray start --block` when a cut server's link came back (Ray 2.60): its first line as seen in
+    # tests/integration/test_netns_cluster.py, the second (the indented process list) as Ray's CLI logger writes it.
+    seen = ("2026-12-21 06:51:15,250\tERR scripts.py:1307 -- \x1b[31mSome Ray subprocesses exited unexpectedly:"
+            "\x1b[39m\n2026-12-21 06:51:15,251\tERR scripts.py:1310 -- \x1b[31m  raylet\x1b[39m [exit code=1]\n")
+    assert supervise.cause(seen) == "Some Ray subprocesses exited unexpectedly: raylet [exit code=1]"
     assert supervise.cause("nothing to see\n") == ""
 
 
