@@ -136,8 +136,6 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     """`ray job submit` from the client host, as docs/cluster.md tells a user; one learner
     on each server; w2's link is cut for longer than the head's node timeout mid-run, then
     its node is started again. The run finishes, its learner on w2 replaced."""
-    from mlflow import MlflowClient
-
     steps = 30
     home = cluster.root / "home"
     uri = f"sqlite:///{cluster.root / 'mlflow.db'}"
@@ -154,15 +152,24 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     cluster.mend("w2")
     cluster.kill_host("w2")
     cluster.start_worker("w2")
-    assert job.wait(timeout=600) == 0, log.read_text(errors="replace")[-3000:]
+    client, run = finished_run(job, log, uri, timeout=600)
+    replaced = client.get_metric_history(run.info.run_id, "fault/learners_replaced")
+    assert max(m.value for m in replaced) >= 1
+    assert max(m.step for m in client.get_metric_history(run.info.run_id, "meta/grad_norm")) >= steps - 10
+
+
+def finished_run(job, log: Path, uri: str, timeout: float):
+    """``(client, run)`` of the one run in the store at ``uri`` once the submitted ``job``
+    (its log ``log``) has succeeded with no traceback, and the run is FINISHED."""
+    from mlflow import MlflowClient
+
+    assert job.wait(timeout=timeout) == 0, log.read_text(errors="replace")[-3000:]
     text = log.read_text(errors="replace")
     assert "Traceback" not in text and "succeeded" in text
     client = MlflowClient(uri)
     (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5)
     assert run.info.status == "FINISHED"
-    replaced = client.get_metric_history(run.info.run_id, "fault/learners_replaced")
-    assert max(m.value for m in replaced) >= 1
-    assert max(m.step for m in client.get_metric_history(run.info.run_id, "meta/grad_norm")) >= steps - 10
+    return client, run
 
 
 def _ray_job(cluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -379,8 +386,6 @@ def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_
     in one line and starts it again, and the eight move onto it with their rows: the run is
     whole, 16 learners, each on its own GPU again. Prints the steps and seconds to detect the
     loss and to be whole."""
-    from mlflow import MlflowClient
-
     learners, steps, cut_s = 16, 60, 30
     supervise(cluster, "w2")
     uri = f"sqlite:///{cluster.root / 'mlflow16.db'}"
@@ -398,12 +403,7 @@ def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_
     time.sleep(cut_s)
     cluster.mend("w2")
     mended_at = time.time()
-    assert job.wait(timeout=1800) == 0, log.read_text(errors="replace")[-3000:]
-    text = log.read_text(errors="replace")
-    assert "Traceback" not in text and "succeeded" in text
-    client = MlflowClient(uri)
-    (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5)
-    assert run.info.status == "FINISHED"
+    client, run = finished_run(job, log, uri, timeout=1800)
     series = {k: {m.step: (m.value, m.timestamp / 1000) for m in client.get_metric_history(run.info.run_id, k)}
               for k in ("meta/loss", "fault/learners_answered", "fault/learners_held", "fault/learners_rejoined",
                         "fault/lost_lifetimes")}
