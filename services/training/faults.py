@@ -19,11 +19,14 @@
   dead; replacements are sized from the CPUs free on the nodes left
   (`services.training.placement`), and one that Ray placed on the lost node before it
   was declared dead dies with it and is replaced again.
+* GPU learners' replacements need a free GPU; those that none has room for are *held*:
+  their rows on a holder (a learner actor on a CPU, asking no GPU), not stepped, so the run
+  goes on with the learners that have a GPU instead of waiting for one.
 * Replacements crowd the nodes that are left. When a node joins that holds none of the
   run's learners (a lost server whose Ray node a supervisor started again, or a new one),
-  `Workers.rejoin` moves replacements onto it, as many as its free resources hold at the
-  run's own share, between steps: rows and all (nothing is lost or restarted), so the
-  run is back to its spread.
+  `Workers.rejoin` moves held learners and replacements onto it, as many as its free
+  resources hold at the run's own share, between steps: rows and all (nothing is lost or
+  restarted), so the run is back to its spread.
 Fault-path keys are the current key folded with a count of faults: not part of the
 uninterrupted run's key stream.
 
@@ -78,7 +81,7 @@ class Workers:
         self.displaced: set[int] = set()  # learners started as replacements: on whatever node had room
         # Learners whose replacement no node had a device for: their rows on a holder (a
         # learner on a CPU, no GPU asked), not stepped, until a node with room joins.
-        self.held: set[int] = set()
+        self.on_hold: set[int] = set()
         self._nodes_seen: frozenset = frozenset()  # the alive nodes at the last `rejoin` look
         self.log = FaultLog()
         self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, its node id or the ref of the answer)
@@ -153,8 +156,8 @@ class Workers:
         """Every learner's meta-step on its rows, the waiting restarts applied first:
         ``[(summary ref, Ended ref)]`` in learner order, not waited for; ``(None, None)`` for
         a held learner (it is not stepped)."""
-        calls = [(None, None) if i in self.held else lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts)
-                 for i, lr in enumerate(self.learners)]
+        step = lambda lr: lr.step.options(num_returns=2).remote(eta_ref, key, self.restarts)  # noqa: E731
+        calls = [(None, None) if i in self.on_hold else step(lr) for i, lr in enumerate(self.learners)]
         self.restarts = None
         return calls
 
@@ -224,7 +227,7 @@ class Workers:
         here = placement.driver_node()
         by_node: dict[str, list[int]] = {}
         for i, node in self.learner_nodes().items():
-            if node != here and i not in self.held:
+            if node != here and i not in self.on_hold:
                 by_node.setdefault(node, []).append(i)
         return [(node, members) for node, members in sorted(by_node.items()) if len(members) > 1]
 
@@ -305,7 +308,7 @@ class Workers:
         """New actors for the learners in ``dead``, all their rows fresh from ``restarts``
         (a ref of the `Restarts` that handed their rows new levels), sized from the CPUs
         free now. Where the learners ask for GPUs and the nodes left have fewer free than
-        ``dead`` need, the rest start as holders (`held`): their rows fresh on a CPU, not
+        ``dead`` need, the rest start as holders (`on_hold`): their rows fresh on a CPU, not
         stepped: the run goes on with the learners that have a device (a lost server's eight
         wait on holders for a server to come back)."""
         for i in dead:
@@ -318,8 +321,8 @@ class Workers:
             self.pending.append((i, self.learners[i].start_fresh.remote(restarts)))
             self.log.learners_replaced += 1
             self.log.dead.discard(i)
-            self.held.discard(i)
-            (self.displaced if device else self.held).add(i)
+            self.on_hold.discard(i)
+            (self.displaced if device else self.on_hold).add(i)
 
     def _device_room(self) -> int | None:
         """How many learners the nodes' free devices (the non-CPU part of ``needs``) hold
@@ -347,19 +350,20 @@ class Workers:
         have come free anywhere), else only while there are replacements and the set of
         alive nodes has changed since the last look: one GCS query a step, then. Returns how
         many moved; a learner found dead meanwhile is left to the next step's recovery."""
-        if not self.displaced and not self.held:
+        if not self.displaced and not self.on_hold:
             return 0
         free = placement.free_by_node()
-        if frozenset(free) == self._nodes_seen and not self.held:
+        if frozenset(free) == self._nodes_seen and not self.on_hold:
             return 0
         self._nodes_seen = frozenset(free)
-        occupied = {node for i, node in self.learner_nodes().items() if i not in self.held}
+        occupied = {node for i, node in self.learner_nodes().items() if i not in self.on_hold}
         plan: dict[int, str] = {}  # learner -> the node it moves to
         for node in sorted(free, key=lambda n: (n in occupied, n)):
             room = min(placement.units(free[node].get(k, 0.0)) // placement.units(v)
                        for k, v in self.needs.items() if placement.units(v) > 0)
-            todo = sorted(self.held - self.log.dead) + (sorted(self.displaced - self.log.dead) if node not in occupied
-                                                         else [])
+            todo = sorted(self.on_hold - self.log.dead)
+            if node not in occupied:
+                todo += sorted(self.displaced - self.log.dead)
             plan.update((i, node) for i in [i for i in todo if i not in plan][:room])
         if not plan:
             return 0
@@ -385,7 +389,7 @@ class Workers:
         kill(self.learners[i])
         self.learners[i] = new
         self.displaced.discard(i)
-        self.held.discard(i)
+        self.on_hold.discard(i)
         self.log.learners_rejoined += 1
         return 1
 
@@ -440,4 +444,4 @@ class Workers:
         return self.log.counts(self.buffer_stats)
 
     def metrics(self, lost_rows: int, answered: int) -> dict:
-        return {**self.log.metrics(lost_rows, answered, self.buffer_stats), "fault/learners_held": len(self.held)}
+        return {**self.log.metrics(lost_rows, answered, self.buffer_stats), "fault/learners_held": len(self.on_hold)}

@@ -248,8 +248,9 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
     status = _wait_job(cluster, job, timeout=900)
     resumed = None
     if status != "SUCCEEDED":
-        resumed = _submit(cluster, home, "--resume", "latest", *common)
-        assert _wait_job(cluster, resumed, timeout=900) == "SUCCEEDED", _ray_job(cluster, "logs", resumed).stdout[-3000:]
+        resumed = _submit(cluster, home, *_resume_latest(experiment, uri))
+        ended = _wait_job(cluster, resumed, timeout=900)
+        assert ended == "SUCCEEDED", _ray_job(cluster, "logs", resumed).stdout[-3000:]
     run_status, logged = _metric_steps(uri, experiment)
     assert run_status == "FINISHED"
     assert sorted(logged) == list(range(1, steps + 1))  # every step once: nothing lost, nothing twice
@@ -263,6 +264,69 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
     print(f"\nhead cut for 75 s, the run at step {at_mend} when it came back: the first job {status}{how}; "
           f"the servers' nodes were back {whole_s:.0f} s after the cut; all {steps} steps logged once, "
           f"steps {without_learners} with no learner answering (skipped)")
+
+
+def _resume_latest(experiment: str, uri: str) -> list[str]:
+    """`groove train`'s arguments that continue the experiment's newest run (its own config)."""
+    return ["--resume", "latest", "--address", "auto", "--experiment", experiment, "--tracking-uri", uri]
+
+
+@pytest.mark.slow
+def test_the_head_lost_mid_run_then_resume_latest_continues_it_exactly(cluster):
+    """Every process of the head's host killed mid-run (its GCS and the job's driver with
+    it), as a crashed head machine would: the job cannot go on. The cluster is started
+    again and `groove train --resume latest` is submitted from the client, as
+    docs/cluster.md says: it continues from the last checkpoint into the same MLflow run,
+    logs every meta-step once, and ends in the state of an uninterrupted run (the Ray run
+    equals the single-process one up to the float error of averaging)."""
+    import jax
+    import numpy as np
+
+    from groove_core.metatrain import trainer_for
+    from services.checkpoints import Checkpointer
+    from services.config import job as config
+
+    steps, experiment = 150, "head-lost"  # about 1 step/s: mid-run when the head goes
+    home = cluster.root / "home-head-lost"
+    uri = f"sqlite:///{cluster.root / 'head-lost.db'}"
+    job = _submit(cluster, home, "--preset", "smoke", "--address", "auto", "--num-learners", "2",
+                  "--experiment", experiment, "--tracking-uri", uri, "-o", f"max_steps={steps}",
+                  "-o", "metatest_every=0", "-o", "checkpoint_every=5")
+    wait_until(lambda: max(map(int, re.findall(rf"meta-step (\d+)/{steps}", _ray_job(cluster, "logs", job).stdout)),
+                           default=0) >= 12, 900, "the run did not reach step 12")
+    for host in ("head", *cluster.workers):  # the head machine crashed; its servers' nodes go with it
+        cluster.kill_host(host)
+    (cluster.root / "ray-head" / "ray_current_cluster").unlink(missing_ok=True)
+    cluster.start_head()
+    cluster.wait_for(1)
+    for host in cluster.workers:
+        cluster.start_worker(host)
+    cluster.wait_for(3)
+    resumed = _submit(cluster, home, *_resume_latest(experiment, uri))
+    ended = _wait_job(cluster, resumed, timeout=900)
+    logs = _ray_job(cluster, "logs", resumed).stdout
+    assert ended == "SUCCEEDED" and "Traceback" not in logs, logs[-3000:]
+    at = int(re.search(r"resumed at meta-step (\d+)", logs).group(1))
+    assert 10 <= at < steps and at % 5 == 0  # the last checkpoint before the crash
+    run_status, logged = _metric_steps(uri, experiment, "meta/loss")
+    assert run_status == "FINISHED" and sorted(logged) == list(range(1, steps + 1))  # each step once
+    # The final state against an uninterrupted single-process run of the same config.
+    job_cfg = config.resolve("smoke", overrides=["num_learners=2"])
+    trainer = trainer_for(job_cfg.global_core())
+    (run_dir,) = (home / "checkpoints").iterdir()
+    got = Checkpointer(run_dir).restore(trainer.abstract_state())
+    want = trainer.init()
+    for _ in range(steps):
+        want, _ = trainer.step(want)
+    assert got.step == steps
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(want)[0], jax.tree.leaves(got.state)):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+        else:
+            assert np.array_equal(x, y), jax.tree_util.keystr(path)
+    print(f"\nhead lost after step 12 or later; `--resume latest` continued at meta-step {at}; all {steps} steps "
+          "logged once; the final state equals an uninterrupted run's")
 
 
 @pytest.fixture(scope="module")

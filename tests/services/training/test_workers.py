@@ -304,7 +304,7 @@ def test_a_replacement_no_gpu_has_room_for_is_held_unstepped_until_a_node_with_r
         got, _ = w.gather([s for s, _ in calls], per_node=False)
         assert set(got) == {0} and w.log.dead == {1}
         w.curriculum(None, None, [calls[0][1]], *w.dead_rows())
-        assert started[-1] == (1, None, False) and w.held == {1} and not w.displaced
+        assert started[-1] == (1, None, False) and w.on_hold == {1} and not w.displaced
         w.wait()
         held_ids = ray.get(w.learners[1].live.remote())[0].tolist()
         assert ray.get(w.learners[1].lifetimes.remote())["fresh"] and held_ids == [w.next_id - 2, w.next_id - 1]
@@ -317,9 +317,9 @@ def test_a_replacement_no_gpu_has_room_for_is_held_unstepped_until_a_node_with_r
 
         here = ray.get(w.learners[0].node.remote())
         monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}})
-        assert w.rejoin() == 0 and w.held == {1}  # no GPU anywhere yet
+        assert w.rejoin() == 0 and w.on_hold == {1}  # no GPU anywhere yet
         monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}, "joined": {"CPU": 1.0, "GPU": 8.0}})
-        assert w.rejoin() == 1 and started[-1] == (1, "joined", True) and not w.held
+        assert w.rejoin() == 1 and started[-1] == (1, "joined", True) and not w.on_hold
         assert ray.get(w.learners[1].live.remote())[0].tolist() == held_ids  # moved with its rows
         got, parts = w.gather([s for s, _ in w.step_learners(ray.put(1.0), None)], per_node=False)
         assert set(got) == {0, 1} and w.metrics(lost_rows=0, answered=2)["fault/learners_held"] == 0
