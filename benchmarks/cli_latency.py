@@ -1,5 +1,5 @@
-"""Wall time of `groove --help`, of every subcommand's ``--help`` and of refusing a
-mistyped config key; one JSON line each.
+"""Wall time of `groove --help`, of every subcommand's ``--help``, of refusing a mistyped
+config key and of `groove ui` until its server answers; one JSON line each.
 
     python benchmarks/cli_latency.py [--repeats 5]
 
@@ -7,17 +7,23 @@ The median of ``--repeats`` runs of the installed console script (a fresh interp
 each time, as a user's shell starts it). The CLI imports JAX, Ray and MLflow only where
 a command runs, so help comes back in well under a second; `groove train -o
 curriculum.replay_prbo=1` (``cli_refuse_s``) is refused by the JAX-free schema check
-(`services.config.schema`) before any of them is imported.
+(`services.config.schema`) before any of them is imported. ``ui_start_s``: from starting
+`groove ui` (on a free loopback port, a fresh groove home with an empty store) until it
+prints the URL, which it does once the server answers ``/health``; then Ctrl-C stops it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import signal
+import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -36,6 +42,8 @@ def main() -> None:
     for cmd in commands:
         report("cli_help_s", [exe, *cmd, "--help"], 0, args.repeats)
     report("cli_refuse_s", [exe, "train", "-o", "curriculum.replay_prbo=1"], 2, args.repeats)
+    times = [ui_start(exe) for _ in range(args.repeats)]
+    emit("ui_start_s", times, "groove ui --port FREE", args.repeats)
 
 
 def report(figure: str, argv: list[str], want_code: int, repeats: int) -> None:
@@ -46,9 +54,33 @@ def report(figure: str, argv: list[str], want_code: int, repeats: int) -> None:
         times.append(time.perf_counter() - t)
         if code != want_code:
             raise SystemExit(f"{' '.join(argv)} exited {code}, not {want_code}")
-    command = " ".join(["groove", *argv[1:]])
+    emit(figure, times, " ".join(["groove", *argv[1:]]), repeats)
+
+
+def emit(figure: str, times: list[float], command: str, repeats: int) -> None:
     print(json.dumps({"figure": figure, "value": round(statistics.median(times), 3), "unit": "s",
                       "config": {"command": command, "repeats": repeats}, "machine": machine()}), flush=True)
+
+
+def ui_start(exe: str) -> float:
+    """Seconds from starting `groove ui` until it prints its URL (the server answered)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory(prefix="groove-ui-bench-") as home:
+        env = {**os.environ, "GROOVE_HOME": home}
+        env.pop("MLFLOW_TRACKING_URI", None)
+        t = time.perf_counter()
+        proc = subprocess.Popen([exe, "ui", "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True, env=env)
+        try:
+            for line in proc.stdout:
+                if "MLflow UI at http://127.0.0.1" in line:
+                    return time.perf_counter() - t
+            raise SystemExit(f"groove ui ended without its URL (exit {proc.wait()})")
+        finally:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=60)
 
 
 if __name__ == "__main__":
