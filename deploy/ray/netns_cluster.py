@@ -64,7 +64,8 @@ class NetnsCluster:
     Ray temp dirs and their logs."""
 
     def __init__(self, name: str = "grv", workers: int = 2, gpus: int = 8, cpus: int = 1,
-                 root: Path | None = None, env: dict | None = None, tracking: bool = False):
+                 root: Path | None = None, env: dict | None = None, tracking: bool = False,
+                 supervised: bool = False):
         if not name.isalnum() or len(name) > 6:
             raise ValueError("name: up to 6 letters or digits (interface names are short)")
         self.name, self.gpus, self.cpus = name, gpus, cpus
@@ -73,6 +74,8 @@ class NetnsCluster:
         self.token = self.root / "token"
         self.extra_env = dict(env or {})
         self.procs: dict[str, subprocess.Popen] = {}
+        self.supervise = supervised  # `up` starts the servers' nodes under supervise.py
+        self.supervised: set[str] = set()  # the hosts whose node runs under it now
 
     # -- names and addresses -----------------------------------------------------------
 
@@ -205,6 +208,7 @@ class NetnsCluster:
             node = [sys.executable, str(Path(__file__).with_name("supervise.py")), "--log",
                     str(self.root / f"{host}-node.log"), "--backoff", "2", "--", *node]
         self.procs[host] = self.popen(host, node, log=f"{host}-supervisor" if supervised else None)
+        (self.supervised.add if supervised else self.supervised.discard)(host)
 
     # -- the tracking host ------------------------------------------------------------------
 
@@ -311,7 +315,7 @@ class NetnsCluster:
         self.start_head()
         self.wait_for(1)
         for host in self.workers:
-            self.start_worker(host)
+            self.start_worker(host, supervised=self.supervise)
         return self.wait_for(1 + len(self.workers))
 
     def kill_host(self, host: str, sig: int = signal.SIGKILL) -> None:

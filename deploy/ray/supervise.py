@@ -50,7 +50,7 @@ def cause(text: str) -> str:
     """The line of a node's output that best says why it ended (the first match of the
     most telling pattern, with the line after it when it ends in a colon), without colours
     or log prefixes, shortened; '' when none says."""
-    lines = [PREFIX.sub("", ANSI.sub("", line).strip()).strip() for line in text.splitlines()]
+    lines = [_bare(ANSI.sub("", line)) for line in text.splitlines()]
     lines = [line for line in lines if line]
     for pattern in CAUSES:
         for n, line in enumerate(lines):
@@ -59,6 +59,15 @@ def cause(text: str) -> str:
                     line = f"{line} {lines[n + 1]}"
                 return line if len(line) <= 160 else line[:157] + "..."
     return ""
+
+
+def _bare(line: str) -> str:
+    """``line`` without its log prefixes: `ray start` echoes a raylet's glog line under a
+    prefix of its own, so there may be two."""
+    line = line.strip()
+    while (bare := PREFIX.sub("", line, count=1).strip()) != line:
+        line = bare
+    return line
 
 
 def say(message: str) -> None:

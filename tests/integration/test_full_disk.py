@@ -197,6 +197,7 @@ def test_full_checkpoint_disk_stops_in_one_line_and_resumes_from_the_last_good_c
         "line": line}))
 
 
+@pytest.mark.slow  # 48 s here; the full checkpoint disk (the run's own data) stays in the default suite
 def test_a_store_on_the_same_full_disk_costs_no_traceback_and_no_metric_point(
         ray_cluster, small_disk, trajectory):
     """The default layout: the sqlite store under the groove home, beside the

@@ -138,6 +138,7 @@ def test_a_server_killed_mid_run_and_back_after_the_run_ended_gets_the_whole_run
     assert not (ckpt / METRICS_NAME).exists() and not (ckpt / STATUS_NAME).exists()
 
 
+@pytest.mark.slow  # 55 s here (it waits out tracking_wait_s); an outage within the wait is in the default suite
 def test_an_outage_past_the_wait_is_one_line_then_groove_sync_sends_the_rest(server, tmp_path):
     def watcher(out: Capture):
         out.wait_for(r"MLflow run ([0-9a-f]{32})", 120)

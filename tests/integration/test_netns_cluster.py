@@ -38,7 +38,7 @@ def cluster():
     skip_loudly("CROSS-HOST TESTS", netns_cluster.NetnsCluster.available())
     # A short root: Ray's unix sockets live under each host's temp dir (a 107-byte limit).
     root = Path(tempfile.mkdtemp(prefix="grvtst-", dir="/tmp"))
-    c = netns_cluster.NetnsCluster(name="grvtst", root=root, env=FAST_HEALTH_CHECK)
+    c = netns_cluster.NetnsCluster(name="grvtst", root=root, env=FAST_HEALTH_CHECK, supervised=True)
     c.down()  # what an interrupted earlier session left (its namespaces, and what runs in them)
     try:
         c.up()
@@ -70,7 +70,9 @@ def _alive(cluster) -> list[str]:
 
 def supervise(cluster, host: str) -> None:
     """``host``'s node started again under deploy/ray/supervise.py, as a server's supervisor
-    runs it (its console: ``root/<host>-supervisor.log``)."""
+    runs it (its console: ``root/<host>-supervisor.log``); nothing to do if it already is."""
+    if host in cluster.supervised:
+        return
     address = cluster.address(host)
     cluster.kill_host(host)
     wait_until(lambda: address not in _alive(cluster), 60, f"{host}'s killed node was never declared dead")
@@ -151,7 +153,7 @@ def test_a_run_submitted_from_the_client_survives_a_cut_server(cluster):
     time.sleep(25)  # past the head's node timeout (about 12 s here)
     cluster.mend("w2")
     cluster.kill_host("w2")
-    cluster.start_worker("w2")
+    cluster.start_worker("w2", supervised=True)
     client, run = finished_run(job, log, uri, timeout=600)
     replaced = client.get_metric_history(run.info.run_id, "fault/learners_replaced")
     assert max(m.value for m in replaced) >= 1
@@ -242,7 +244,7 @@ def test_the_drivers_host_cut_off_past_rays_timeouts_then_resume_latest_continue
         cluster.kill_host(host)
     time.sleep(1)
     for host in cluster.workers:
-        cluster.start_worker(host)
+        cluster.start_worker(host, supervised=True)
     cluster.wait_for(3)
     whole_s = time.time() - t_cut
     status = _wait_job(cluster, job, timeout=900)
@@ -300,7 +302,7 @@ def test_the_head_lost_mid_run_then_resume_latest_continues_it_exactly(cluster):
     cluster.start_head()
     cluster.wait_for(1)
     for host in cluster.workers:
-        cluster.start_worker(host)
+        cluster.start_worker(host, supervised=True)
     cluster.wait_for(3)
     resumed = _submit(cluster, home, *_resume_latest(experiment, uri))
     ended = _wait_job(cluster, resumed, timeout=900)

@@ -185,6 +185,7 @@ def test_every_node_listens_on_loopback_only(nodes):
     assert addresses and all(a.rsplit(":", 1)[0] in ("127.0.0.1", "[::ffff:127.0.0.1]") for a in addresses), addresses
 
 
+@pytest.mark.slow  # 76 s here; a killed learner's recovery is in the default suite (test_faults.py)
 def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(nodes, tmp_path):
     run = Train(nodes, tmp_path)
     run.wait_step(KILL_AFTER)
@@ -226,6 +227,7 @@ def test_lost_worker_node_takes_its_learners_and_scorers_and_the_run_completes(n
                      lifetimes_lost=sum(v for v, _ in series["fault/lost_lifetimes"].values()))
 
 
+@pytest.mark.slow  # 82 s here; the buffer's restore is in the default suite (test_faults.py)
 def test_lost_buffer_node_restores_the_buffer_from_the_last_checkpoint(nodes, tmp_path):
     for name in ("node_c", "node_d"):  # a machine joins for each one an earlier test took
         if len(nodes.alive_workers()) < 2:

@@ -85,6 +85,7 @@ def test_sharded_learner_equals_unsharded():
     assert any(np.abs(np.asarray(g)).max() > 0 for g in plain["grads"])  # a gradient, not zeros
 
 
+@pytest.mark.slow  # 19 s here: a benchmark's own check
 def test_scaling_benchmark_reports_its_figures(ray_cluster):
     sys.path.insert(0, str(REPO / "benchmarks"))
     import scaling
@@ -124,6 +125,7 @@ def test_scaling_benchmark_reports_its_figures(ray_cluster):
     assert updates == pytest.approx(4 * k * steps, rel=1e-6)
 
 
+@pytest.mark.slow  # 20 s here: a benchmark's own check
 def test_coordinator_costs_benchmark_reports_its_figures():
     sys.path.insert(0, str(REPO / "benchmarks"))
     import coordinator_costs

@@ -357,6 +357,7 @@ def test_eta_is_a_registered_model_that_trains_agents(smoke, store, tmp_path, tr
     assert os.environ.get("MLFLOW_TRACKING_URI") != uri  # the registry left the process's default alone
 
 
+@pytest.mark.slow  # 34 s here (the dashboard's start); the embedded Ray without it is in every run
 def test_ray_dashboard_of_a_local_run_is_on_loopback_and_answers(tmp_path):
     """`groove train --ray-dashboard`: the embedded Ray's dashboard on 127.0.0.1, its URL
     said, and the page served while the run goes."""

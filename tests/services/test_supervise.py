@@ -67,6 +67,11 @@ def test_cause_prefers_the_line_that_says_why():
     seen = ("2026-12-21 06:51:15,250\tERR scripts.py:1307 -- \x1b[31mSome Ray subprocesses exited unexpectedly:"
             "\x1b[39m\n2026-12-21 06:51:15,251\tERR scripts.py:1310 -- \x1b[31m  raylet\x1b[39m [exit code=1]\n")
     assert supervise.cause(seen) == "Some Ray subprocesses exited unexpectedly: raylet [exit code=1]"
+    # The raylet's own line, echoed by `ray start` under its prefix (seen in the same test):
+    echoed = ("2026-12-21 08:01:24,010\tERR scripts.py:122 -- \x1b[31m[2026-12-21 08:01:23,818 C 10101 10101] "
+              "(raylet) node_manager.cc:971: [Timeout] Exiting because this node manager has mistakenly been marked "
+              "as dead by the GCS: GCS failed to check the health of this node for 5 times.\x1b[39m")
+    assert supervise.cause(echoed).startswith("node_manager.cc:971: [Timeout] Exiting because this node manager")
     assert supervise.cause("nothing to see\n") == ""
 
 

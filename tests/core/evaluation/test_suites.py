@@ -163,6 +163,7 @@ def test_eta_changes_the_gridworld_result(eta):
     assert not np.allclose(a.returns, b.returns)
 
 
+@pytest.mark.slow  # 24 s here; `groove metatest`'s MinAtar suite end to end stays in the default suite
 def test_minatar_end_to_end(eta):
     rule = suites.rule_for("minatar", RULE)
     out = suites.train_env("minatar", "breakout", (0, 1), rule, eta, TINY)

@@ -53,6 +53,7 @@ def test_ppo_baseline_on_a_random_level(capsys):
     assert got["random_policy_return"] <= got["optimal_return"] + 0.1 + 0.05 * abs(got["optimal_return"])
 
 
+@pytest.mark.slow  # 42 s here (eight layouts); a random level's baseline stays in the default suite
 def test_a_handcrafted_level_is_trained_on_eight_layouts_by_default(capsys):
     code, out, err = run(capsys, "--algo", "a2c", "--env", "gridworld:long", "--seeds", "1", "--updates", "3")
     assert code == 0, err

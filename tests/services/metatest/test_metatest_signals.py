@@ -18,7 +18,8 @@ from mlflow import MlflowClient
 from services.runtime import paths
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+# SIGINT under `slow` for time (22 s here): both go through the same handler.
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
 def test_a_stopped_metatest_says_so_in_one_line_and_marks_its_run_killed(tmp_path, sig):
     exe = shutil.which("groove") or str(Path(sys.executable).parent / "groove")
     uri = paths.sqlite_uri(tmp_path / "m.db")
