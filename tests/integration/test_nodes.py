@@ -305,7 +305,7 @@ def test_replacements_move_onto_a_node_that_joins_and_the_run_is_spread_again(no
 HELD_STEPS = 24
 
 
-@pytest.mark.slow  # its own cluster and a 24-step run, about 4 minutes here
+@pytest.mark.slow  # its own cluster and a 24-step run, about 2 minutes here
 def test_a_gpu_server_lost_leaves_its_learner_held_until_a_server_with_a_free_gpu_joins(tmp_path):
     """GPU learners, one on each of two one-GPU servers (JAX on their CPUs; Ray's GPUs are
     declared). One server goes: no GPU is free on the nodes left, so its learner's
@@ -343,4 +343,5 @@ def test_a_gpu_server_lost_leaves_its_learner_held_until_a_server_with_a_free_gp
     assert sorted((a["node"], a["gpus"]) for a in last.values()) == [("gpu_a", 1.0), ("gpu_c", 1.0)]
     ts = {s: t for s, (_, t) in series["meta/loss"].items()}
     recovery_figures("a held GPU learner moves onto a GPU server that joined", series, killed_at, held, rejoined,
-                     nodes="head 0 CPU + 2 CPU + 2 x (1 CPU, 1 GPU); then 1 CPU, 1 GPU", steps_held=rejoined - held, seconds_from_join_to_rejoin=ts[rejoined] - joined_at)
+                     nodes="head 0 CPU + 2 CPU + 2 x (1 CPU, 1 GPU); then 1 CPU, 1 GPU", steps_held=rejoined - held,
+                     seconds_from_join_to_rejoin=ts[rejoined] - joined_at)
