@@ -7,7 +7,8 @@ Runs the command (``ray start --block`` for a worker server), its output appende
 supervisor that `docs/cluster.md` assumes on a server without the cluster launcher's
 autoscaler (which restarts lost workers itself): a server whose link was down for longer
 than the head's node timeout comes back to a head that has declared its node dead, its
-raylet exits with a C++ check failure and a stack dump, and ``ray start --block`` ends.
+raylet exits with a fatal C++ log line (and, in some Ray versions, a stack dump), and
+``ray start --block`` ends.
 Here that is one line on the console, naming the cause and where the dump is, and the node
 starts again under a new node id; a run waiting for it (its learners held or crowded onto
 the other servers) moves them back onto it between meta-steps (`faults.Workers.rejoin`).
@@ -106,6 +107,8 @@ class Supervisor:
             with open(self.log, "ab") as out:
                 self.child = subprocess.Popen(self.command, stdout=out, stderr=subprocess.STDOUT,
                                               start_new_session=True)
+            if self.stopping:  # a signal came while it started
+                self.stop()
             t0 = time.monotonic()
             say(f"started {Path(self.command[0]).name} (pid {self.child.pid}); its output goes to {self.log}")
             code = self.child.wait()
