@@ -97,7 +97,7 @@ def supervisor_console(cluster, host: str) -> list[str]:
 def test_a_cut_server_is_declared_dead_and_its_supervised_node_starts_again_with_one_line(cluster):
     """w2's link cut until the head declares its node dead, then mended: the node finds it
     was declared dead and ends, and its supervisor says so in one line (the raylet's own
-    output, stack dump and all, goes to the node's log) and starts it again; it joins."""
+    output, with any stack dump, goes to the node's log) and starts it again; it joins."""
     w2 = cluster.address("w2")
     supervise(cluster, "w2")
     cluster.cut("w2")
