@@ -38,6 +38,8 @@ composes the phases.
 
 from __future__ import annotations
 
+import time
+
 import jax
 import numpy as np
 import ray
@@ -314,7 +316,7 @@ class Workers:
         for i in dead:
             kill(self.learners[i])  # first, so that what they held may be free when counted
         cpus = placement.replacement_share(len(dead), self.cpu_share)
-        room = self._device_room()
+        room = placement.device_room(self.needs)
         for n, i in enumerate(dead):
             device = room is None or n < room
             self.learners[i] = self._learner(i, cpus, None, device)
@@ -323,15 +325,6 @@ class Workers:
             self.log.dead.discard(i)
             self.on_hold.discard(i)
             (self.displaced if device else self.on_hold).add(i)
-
-    def _device_room(self) -> int | None:
-        """How many learners the nodes' free devices (the non-CPU part of ``needs``) hold
-        now; None when learners ask for no device (CPU shares shrink to fit instead)."""
-        devices = {k: placement.units(v) for k, v in self.needs.items() if k != "CPU" and placement.units(v) > 0}
-        if not devices:
-            return None
-        return sum(min(placement.units(f.get(k, 0.0)) // u for k, u in devices.items())
-                   for f in placement.free_by_node().values())
 
     def recover_learners(self) -> None:
         """Between steps: the dead learners' rows through the curriculum phase, as lost rows,
@@ -359,8 +352,7 @@ class Workers:
         occupied = {node for i, node in self.learner_nodes().items() if i not in self.on_hold}
         plan: dict[int, str] = {}  # learner -> the node it moves to
         for node in sorted(free, key=lambda n: (n in occupied, n)):
-            room = min(placement.units(free[node].get(k, 0.0)) // placement.units(v)
-                       for k, v in self.needs.items() if placement.units(v) > 0)
+            room = placement.room(free[node], self.needs)
             todo = sorted(self.on_hold - self.log.dead)
             if node not in occupied:
                 todo += sorted(self.displaced - self.log.dead)
@@ -370,6 +362,16 @@ class Workers:
         self.flush_restarts()
         self.wait()
         return sum(self._move(i, node) for i, node in plan.items() if i not in self.log.dead)
+
+    def wait_for_a_learner(self, poll_s: float = 2.0) -> float:
+        """While every learner is held (every GPU server lost), wait, looking for room at each
+        poll, rather than let the run count meta-steps that no learner takes: the run goes on
+        with fewer learners, never with none. Returns the seconds waited."""
+        t0 = time.monotonic()
+        while self.learners and len(self.on_hold) == len(self.learners):
+            time.sleep(poll_s)
+            self.rejoin()
+        return time.monotonic() - t0
 
     def _move(self, i: int, node: str) -> int:
         """Learner ``i`` onto ``node``: its rows read, a new actor there given them, the old

@@ -99,3 +99,15 @@ def run_share(count: int, capacities=None) -> float:
 def replacement_share(count: int, cap: float) -> float:
     """The CPU share of each of ``count`` replacements, from what is free now, at most ``cap``."""
     return fit_share(node_cpus(free=True), count, cap)
+
+
+def room(free: dict[str, float], needs: dict[str, float]) -> int:
+    """How many actors that each ask ``needs`` fit into one node's ``free`` resources."""
+    return min((units(free.get(k, 0.0)) // units(v) for k, v in needs.items() if units(v) > 0), default=0)
+
+
+def device_room(needs: dict[str, float]) -> int | None:
+    """How many actors the cluster's free devices (the non-CPU part of ``needs``) hold now,
+    node by node; None when ``needs`` asks for no device (CPU shares shrink to fit instead)."""
+    devices = {k: v for k, v in needs.items() if k != "CPU" and units(v) > 0}
+    return sum(room(f, devices) for f in free_by_node().values()) if devices else None

@@ -119,6 +119,7 @@ class RayEngine:
         w = self.workers
         clock = StepClock()
         w.rejoin()  # replacements back onto a node that joined again (a no-op while none did)
+        w.wait_for_a_learner()  # every learner held: wait for a GPU rather than count empty steps
         clock.tick("rejoin")
         key, k_learn, k_curriculum, k_antagonist = (np.asarray(k) for k in self.trainer.step_keys(self.held.key))
         sent = jax.device_get(self.eta)

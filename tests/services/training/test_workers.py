@@ -323,5 +323,24 @@ def test_a_replacement_no_gpu_has_room_for_is_held_unstepped_until_a_node_with_r
         assert ray.get(w.learners[1].live.remote())[0].tolist() == held_ids  # moved with its rows
         got, parts = w.gather([s for s, _ in w.step_learners(ray.put(1.0), None)], per_node=False)
         assert set(got) == {0, 1} and w.metrics(lost_rows=0, answered=2)["fault/learners_held"] == 0
+
+        # Every learner lost, no GPU anywhere: both held, and the run waits for room instead
+        # of counting steps that no learner takes; a server with two free GPUs ends the wait.
+        monkeypatch.setattr(placement, "free_by_node", lambda: {here: {"CPU": 2.0}})
+        kill(w.learners[0])
+        kill(w.learners[1])
+        calls = w.step_learners(ray.put(1.0), None)
+        assert w.gather([s for s, _ in calls], per_node=False) == ({}, [])
+        w.curriculum(None, None, [], *w.dead_rows())
+        assert w.on_hold == {0, 1}
+        looks = []
+
+        def free():
+            looks.append(1)
+            return {here: {"CPU": 2.0}, **({"back": {"CPU": 1.0, "GPU": 2.0}} if len(looks) > 3 else {})}
+
+        monkeypatch.setattr(placement, "free_by_node", free)
+        assert w.wait_for_a_learner(poll_s=0.01) > 0 and len(looks) > 3
+        assert not w.on_hold and [n for _, n, _ in started[-2:]] == ["back", "back"]
     finally:
         w.close()
