@@ -366,9 +366,10 @@ class Workers:
     def wait_for_a_learner(self, poll_s: float = 2.0) -> float:
         """While every learner is held (every GPU server lost), wait, looking for room at each
         poll, rather than let the run count meta-steps that no learner takes: the run goes on
-        with fewer learners, never with none. Returns the seconds waited."""
+        with fewer learners, never with none (a holder found dead ends the wait: the step's
+        recovery replaces it). Returns the seconds waited."""
         t0 = time.monotonic()
-        while self.learners and len(self.on_hold) == len(self.learners):
+        while self.learners and len(self.on_hold) == len(self.learners) and not self.log.dead:
             time.sleep(poll_s)
             self.rejoin()
         return time.monotonic() - t0
