@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 MISSING_ON_DEVICE = ("ray", "mlflow", "gymnax", "gymnasium", "rliable", "ale_py", "minatar")
 
 
-@pytest.mark.slow  # 219 s on the 2-core CI machine (four cold processes); run it before spending device time
+@pytest.mark.slow  # 219 s on a 2-core machine like CI's (four cold processes); run it before spending device time
 def test_dry_run_runs_every_step_without_the_missing_packages(tmp_path):
     block = tmp_path / "block"
     block.mkdir()

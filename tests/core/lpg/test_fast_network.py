@@ -75,7 +75,7 @@ def test_fast_network_recomputes_its_steps_in_the_backward_pass(cell):
     assert "remat" not in str(jax.make_jaxpr(jax.grad(loss(dataclasses.replace(net, fast=False))))(eta))
 
 
-# The GRU case is under `slow` for time (86 s on the 2-core CI machine): the LSTM, the
+# The GRU case is under `slow` for time (86 s on a 2-core machine like CI's): the LSTM, the
 # paper's cell, keeps the check in the default suite.
 @pytest.mark.parametrize("cell", [pytest.param("gru", marks=pytest.mark.slow), "lstm"])
 def test_one_meta_step_agrees_with_the_plain_network(cell):
