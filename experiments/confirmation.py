@@ -2,11 +2,14 @@
 
     python experiments/confirmation.py --out DIR --train-tree TREE [--phase train|confirm|last|variants|all]
                                        [--seeds 3-7] [--tiny] [--arm NAME=SCORE[:KEY=VALUE,...]]...
+                                       [--train-commit COMMIT]
 
 ``--arm`` (after the confirmation: issue 20 §5's fidelity arms) replaces the two arms with the
 ones named, each a score and overrides on top of the confirmation's configuration, trained by
 the same tree so that only those overrides differ; e.g. ``--arm groove_cap160=algorithmic_regret:
 curriculum.capacity=160`` (a buffer that fills by mid-run), with ``--out`` a directory of its own.
+An arm whose code the confirmation's tree lacks (PVL and L1 as PLR defines them) trains at a
+later commit, ``--train-commit``, beside a control arm trained by that same commit.
 
 Everything this script decides was fixed in the pre-registration before its first run:
 
@@ -83,13 +86,13 @@ def _git(tree: pathlib.Path, *args: str) -> str:
     return subprocess.run(["git", *args], capture_output=True, text=True, cwd=tree, check=True).stdout.strip()
 
 
-def check_train_tree(tree: pathlib.Path, tiny: bool) -> dict:
-    """The tree must be TRAIN_COMMIT with nothing changed in its code; a toy run may use any."""
+def check_train_tree(tree: pathlib.Path, tiny: bool, commit: str = TRAIN_COMMIT) -> dict:
+    """The tree must be ``commit`` with nothing changed in its code; a toy run may use any."""
     head = _git(tree, "rev-parse", "HEAD")
     dirty = _git(tree, "status", "--porcelain", "--", "groove_core", "services")
-    if not tiny and (head != TRAIN_COMMIT or dirty):
+    if not tiny and (head != commit or dirty):
         raise SystemExit(f"--train-tree {tree} is at {head[:10]}{' with changes' if dirty else ''}; "
-                         f"the confirmation trains at {TRAIN_COMMIT[:10]} (git worktree add TREE {TRAIN_COMMIT[:10]})")
+                         f"this campaign trains at {commit[:10]} (git worktree add TREE {commit[:10]})")
     return {"train_commit": head, "core_tree": _git(tree, "rev-parse", "HEAD:groove_core")}
 
 
@@ -235,6 +238,9 @@ def main(argv=None) -> None:
     p.add_argument("--phase", default="all", choices=("train", "confirm", "last", "variants", "all"))
     p.add_argument("--seeds", default="3-7", type=parse_seeds)
     p.add_argument("--tiny", action="store_true")
+    p.add_argument("--train-commit", default=TRAIN_COMMIT,
+                   help="with --arm only: the commit the tree must be at, for arms whose code the confirmation's "
+                        "tree lacks (each with a control arm trained beside it)")
     p.add_argument("--arm", action="append", type=parse_arm, default=[],
                    help="NAME=SCORE[:KEY=VALUE,...], instead of groove and lpg (repeatable)")
     args = p.parse_args(argv)
@@ -243,8 +249,14 @@ def main(argv=None) -> None:
         for name, score_name, overrides in args.arm:
             ARMS[name] = score_name
             ARM_OVERRIDES[name] = overrides
+    if args.train_commit != TRAIN_COMMIT and not args.arm:
+        p.error("--train-commit: the confirmation's own arms train at TRAIN_COMMIT; give --arm with it")
     plan = TINY if args.tiny else FULL
-    code = check_train_tree(args.train_tree.resolve(), args.tiny)
+    try:
+        commit = _git(args.train_tree.resolve(), "rev-parse", "--verify", f"{args.train_commit}^{{commit}}")
+    except subprocess.CalledProcessError:
+        p.error(f"--train-commit {args.train_commit}: not a commit of {args.train_tree}")
+    code = check_train_tree(args.train_tree.resolve(), args.tiny, commit)
     _head()  # fixed now: later edits to the checkout must not relabel this campaign's scores
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
