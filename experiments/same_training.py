@@ -1,0 +1,90 @@
+"""Does a later commit train what an earlier one trained? η bit for bit after N meta-steps.
+
+    python experiments/same_training.py --trees /work/frozen/train_e360fff5 /work/main \
+        [--preset cpu] [--steps 60] [-o curriculum.score=algorithmic_regret ...] [--out DIR]
+
+Each tree trains ``--steps`` meta-steps of ``--preset`` at one seed with its own code
+(``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
+checkpoint directory), exports its last η, and the η of every tree are compared leaf by leaf
+(this checkout's reader loads the η files: the format is stable across the trees compared).
+One JSON line per tree, then one line with the largest absolute difference of each leaf
+against the first tree's and whether all are identical.
+
+Why: a fidelity arm trained at a later commit is compared with runs an older commit trained.
+If the two commits train the control configuration to the same η, the older runs are that
+arm's controls, with nothing but the arm's own change between them. A run long enough for
+lifetimes to end, the buffer to fill past ``min_fill`` and replays to start (60 steps of the
+`cpu` preset: about 50 ended lifetimes, 35 stored levels) covers the curriculum's code too;
+the validation meta-test is pushed past the run so that only training is compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def train(tree: Path, work: Path, preset: str, steps: int, seed: int, overrides: list[str]) -> Path:
+    """The η file of ``steps`` meta-steps trained by ``tree``'s code."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "GROOVE_HOME": str(work / "home")}
+    ckpt, eta = work / "ckpt", work / "eta.groove"
+    argv = ["train", "--preset", preset, "--checkpoint-dir", str(ckpt), "--tracking-uri",
+            f"sqlite:///{work / 'mlflow.db'}", "-o", f"seed={seed}", "-o", f"max_steps={steps}",
+            "-o", f"checkpoint_every={steps}", "-o", f"metatest_every={100 * steps}"]
+    for o in overrides:
+        argv += ["-o", o]
+    with open(work / "log", "w") as log:
+        for args in (argv, ["export-eta", "--checkpoint", str(ckpt), "--which", "latest", "--out", str(eta)]):
+            if subprocess.call([sys.executable, "-m", "services.cli", *args], cwd=tree, env=env, stdout=log,
+                               stderr=subprocess.STDOUT) != 0:
+                raise SystemExit(f"{tree}: groove {args[0]} failed; see {work / 'log'}")
+    return eta
+
+
+def leaves(eta_file: Path) -> list[np.ndarray]:
+    import jax
+
+    from services import metatest
+
+    return [np.asarray(x) for x in jax.tree.leaves(metatest.load_eta_file(eta_file).eta)]
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--trees", nargs="+", required=True, type=Path, help="git worktrees; the first is the reference")
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("-o", "--override", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", type=Path, default=None, help="keep each tree's run here (default: a temporary directory)")
+    args = p.parse_args(argv)
+    for tree in args.trees:
+        if not (tree / "services").is_dir():
+            p.error(f"--trees: {tree} is not a groove checkout")
+    root = args.out or Path(tempfile.mkdtemp(prefix="same-training-"))
+    got = []
+    for i, tree in enumerate(args.trees):
+        work = root / f"{i}-{tree.name}"
+        if work.exists():
+            p.error(f"--out: {work} exists; give a directory without a run of this tree in it")
+        work.mkdir(parents=True)
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True).stdout.strip()
+        got.append(leaves(train(tree.resolve(), work.resolve(), args.preset, args.steps, args.seed, args.override)))
+        print(json.dumps({"tree": str(tree), "commit": commit, "leaves": len(got[-1])}), flush=True)
+    ref = got[0]
+    diffs = [[float(np.max(np.abs(a - b))) if a.shape == b.shape else None for a, b in zip(ref, other)]
+             if len(other) == len(ref) else None for other in got[1:]]
+    same = all(d is not None and all(x == 0.0 for x in d) for d in diffs)
+    print(json.dumps({"preset": args.preset, "steps": args.steps, "seed": args.seed, "overrides": args.override,
+                      "max_abs_diff_per_leaf": diffs, "identical": same}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
