@@ -9,7 +9,8 @@ ones named, each a score and overrides on top of the confirmation's configuratio
 the same tree so that only those overrides differ; e.g. ``--arm groove_cap160=algorithmic_regret:
 curriculum.capacity=160`` (a buffer that fills by mid-run), with ``--out`` a directory of its own.
 An arm whose code the confirmation's tree lacks (PVL and L1 as PLR defines them) trains at a
-later commit, ``--train-commit``, beside a control arm trained by that same commit.
+later commit, ``--train-commit``. Its controls are then either trained by that commit too or
+shown to train as TRAIN_COMMIT does (`experiments/same_training.py`: the same η bit for bit).
 
 Everything this script decides was fixed in the pre-registration before its first run:
 
@@ -240,7 +241,7 @@ def main(argv=None) -> None:
     p.add_argument("--tiny", action="store_true")
     p.add_argument("--train-commit", default=TRAIN_COMMIT,
                    help="with --arm only: the commit the tree must be at, for arms whose code the confirmation's "
-                        "tree lacks (each with a control arm trained beside it)")
+                        "tree lacks (see experiments/same_training.py for their controls)")
     p.add_argument("--arm", action="append", type=parse_arm, default=[],
                    help="NAME=SCORE[:KEY=VALUE,...], instead of groove and lpg (repeatable)")
     args = p.parse_args(argv)
