@@ -3,8 +3,9 @@
     python experiments/confirmation_report.py --confirm DIR --first DIR --out FILE.json [--figure FILE]
 
 ``--confirm``: the confirmation's directory (``runs/<arm>-<seed>/<set>.<which>.json``);
-``--first``: the first campaign's (``runs/<arm>-<seed>/mazes.json``, seeds 0–2, pooled on the
-16 old mazes only). For every set, checkpoint and normalisation: the tasks kept and dropped
+``--first``: the first campaign's (``runs/<arm>-<seed>/<set>.json``, seeds 0–2: pooled with the
+confirmation's runs on the 16 old mazes only, and read again over runs on each of its own sets,
+under ``first_campaign``). For every set, checkpoint and normalisation: the tasks kept and dropped
 (a task any run cannot score is dropped for all), each arm's per-run scores, run-level
 bootstrap intervals, the difference's interval, the exact permutation test and Welch's t
 over per-run IQMs (`run_stats.compare`), and rliable's stratified interval per arm,
@@ -31,6 +32,10 @@ ALPHA = 0.05
 SETS = ("mazes64", "mazes16", "heldout", "openmaze64", "maze7_64", "maze150_64")
 NORMALISATIONS = ("optimal", "a2c")
 TWO_SIDED = {"heldout"}  # the paper claims GROOVE ahead, the first campaign saw LPG ahead
+FIRST_SEEDS = (0, 1, 2)
+# The first campaign's sets and each test's direction: the mazes' was the hypothesis; on the
+# others the first campaign saw LPG level or ahead, so both ways.
+FIRST_SETS = {"mazes": "greater", "heldout": "two-sided", "handcrafted": "two-sided", "minatar": "two-sided"}
 
 
 def task_vector(result: dict, norm: str) -> dict[str, float]:
@@ -114,8 +119,27 @@ def build(confirm: pathlib.Path, first: pathlib.Path | None) -> dict:
                 report["sets"][f"{set_name}.{which}"] = entry
     pooled = load_runs(confirm, first, "mazes16", "best", pooled=True)
     report["sets"]["mazes16.best.pooled_0-7"] = {n: analyse(pooled, n, "greater") for n in NORMALISATIONS}
+    if first is not None:
+        report["first_campaign"] = first_campaign(first)
     report.update(outcome(report))
     return report
+
+
+def first_campaign(first: pathlib.Path) -> dict:
+    """Seeds 0–2 read again over runs, on that campaign's own sets (its files' η are gone, so
+    these are all it has): the same statistics, both normalisations where a DP optimum exists
+    (MinAtar has none)."""
+    out = {"seeds": list(FIRST_SEEDS), "sets": {}}
+    for set_name, alt in FIRST_SETS.items():
+        runs = {a: {} for a in ARMS}
+        for arm in ARMS:
+            for seed in FIRST_SEEDS:
+                f = first / "runs" / f"{arm}-{seed}" / f"{set_name}.json"
+                if f.exists():
+                    runs[arm][f"{arm}-{seed}"] = json.loads(f.read_text())
+        norms = ("a2c",) if set_name == "minatar" else NORMALISATIONS
+        out["sets"][set_name] = {n: analyse(runs, n, alt) for n in norms}
+    return out
 
 
 def figure(report: dict, path: pathlib.Path) -> list[pathlib.Path]:

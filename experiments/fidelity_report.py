@@ -29,7 +29,6 @@ import pathlib
 import re
 
 import numpy as np
-from scipy import stats as sstats
 
 from groove_core.evaluation import run_stats
 
@@ -67,10 +66,8 @@ def paired(a: dict[int, float], c: dict[int, float]) -> dict | None:
     d = np.array([a[s] - c[s] for s in seeds])
     out = {"seeds": seeds, "differences": d.tolist(), "mean_difference": float(d.mean())}
     if len(seeds) >= 2:
-        res = sstats.permutation_test((d,), np.mean, permutation_type="samples", alternative="two-sided",
-                                      n_resamples=np.inf)
-        out["sign_flip_p"] = float(res.pvalue)
-        out["smallest_possible_p"] = 2 / 2 ** len(seeds)
+        test = run_stats.paired_permutation_p(d, "two-sided")
+        out["sign_flip_p"], out["smallest_possible_p"] = test["p"], test["smallest_possible_p"]
     return out
 
 

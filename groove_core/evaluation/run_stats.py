@@ -10,6 +10,7 @@ run's evaluation, not between meta-training seeds. Between arms, whole runs are 
     run_bootstrap(m)               each aggregate of a runs × tasks matrix, CI over runs
     compare(a, b)                  arm intervals, the difference's interval, the exact
                                    permutation test and Welch's t over per-run aggregates
+    paired_permutation_p(d)        the exact sign-flip test over per-seed differences
 
 Matrices are ``[runs, tasks]`` of normalised scores. Host-side numpy, scipy and arch
 (the bootstrap rliable itself is built on); no JAX.
@@ -120,7 +121,22 @@ def permutation_p(x: np.ndarray, y: np.ndarray, alternative: str = "greater", se
         n_resamples=np.inf if exact else MC_PERMUTATIONS, rng=np.random.default_rng(seed))
     return {"statistic": float(res.statistic), "p": float(res.pvalue), "alternative": alternative,
             "exact": exact, "permutations": splits if exact else MC_PERMUTATIONS,
-            "smallest_possible_p": 1.0 / splits if exact else None}
+            "smallest_possible_p": _smallest_p(splits, alternative) if exact else None}
+
+
+def paired_permutation_p(d: np.ndarray, alternative: str = "two-sided") -> dict:
+    """Exact sign-flip test of mean(d) over paired differences (one per seed both arms
+    trained): every one of the 2^n sign patterns."""
+    d = np.asarray(d, np.float64)
+    res = sps.permutation_test((d,), lambda a, axis: np.mean(a, axis=axis), vectorized=True,
+                               permutation_type="samples", alternative=alternative, n_resamples=np.inf)
+    return {"statistic": float(res.statistic), "p": float(res.pvalue), "alternative": alternative,
+            "exact": True, "permutations": 2 ** d.size, "smallest_possible_p": _smallest_p(2 ** d.size, alternative)}
+
+
+def _smallest_p(patterns: int, alternative: str) -> float:
+    # scipy's two-sided p doubles the smaller tail, so the extreme pattern alone gives 2/patterns.
+    return min(1.0, (2.0 if alternative == "two-sided" else 1.0) / patterns)
 
 
 def welch(x: np.ndarray, y: np.ndarray, alternative: str = "greater") -> dict:

@@ -66,6 +66,19 @@ def test_exact_permutation_p_matches_the_hand_count():
     assert r["p"] == pytest.approx(1 / 20) and r["smallest_possible_p"] == pytest.approx(0.05)
     # The other direction is not significant.
     assert run_stats.permutation_p(np.array([0.44, 0.76, 0.57]), np.array([0.23, 0.42, 0.39]), "less")["p"] == 1.0
+    # Two-sided, the extreme split counts in both tails: 2 / 20.
+    r = run_stats.permutation_p(np.array([0.44, 0.76, 0.57]), np.array([0.23, 0.42, 0.39]), "two-sided")
+    assert r["p"] == pytest.approx(0.1) and r["smallest_possible_p"] == pytest.approx(0.1)
+
+
+def test_paired_sign_flip_p_matches_the_hand_count():
+    # Differences 1, −2, 3 (mean 2/3): the 8 sign patterns sum to ±6, ±4, ±2, ±0; the 6 whose
+    # |sum| reaches 2 give two-sided p = 6/8; one-sided ("greater"), sums 6, 4, 2: 3/8.
+    assert run_stats.paired_permutation_p(np.array([1.0, -2.0, 3.0]))["p"] == pytest.approx(0.75)
+    assert run_stats.paired_permutation_p(np.array([1.0, -2.0, 3.0]), "greater")["p"] == pytest.approx(3 / 8)
+    # Every pair the same way: the least 3 pairs allow, 2/8 two-sided.
+    r = run_stats.paired_permutation_p(np.array([-0.008, -0.014, -0.021]))
+    assert r["p"] == pytest.approx(0.25) and r["smallest_possible_p"] == pytest.approx(0.25) and r["permutations"] == 8
 
 
 def test_compare_reports_every_aggregate_over_runs():
