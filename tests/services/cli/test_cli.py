@@ -28,6 +28,14 @@ def test_help_imports_neither_jax_nor_ray_nor_mlflow():
     assert out.strip() == "[]"
 
 
+def test_python_m_services_cli_is_the_groove_command():
+    """How the experiments run a training tree's own code (no install): its exit code and
+    one-line errors are the command's."""
+    r = subprocess.run([sys.executable, "-m", "services.cli", "train", "--preset", "nowhere"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "invalid choice: 'nowhere'" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_every_subcommand_has_a_description(capsys):
     from services.cli import build_parser
 
