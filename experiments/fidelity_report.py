@@ -51,8 +51,9 @@ def load(root: pathlib.Path, arm: str, set_name: str) -> dict[int, dict]:
 
 def matrices(arm: dict[int, dict], control: dict[int, dict]):
     """[runs, tasks] of each side over the tasks every run of both scores, and what was dropped."""
-    vectors = {side: {s: task_vector(r, NORM) for s, r in runs.items()} for side, runs in (("arm", arm),
-                                                                                           ("control", control))}
+    # Rows in seed order, as `compare` labels them.
+    vectors = {side: {s: task_vector(runs[s], NORM) for s in sorted(runs)} for side, runs in (("arm", arm),
+                                                                                            ("control", control))}
     tasks = sorted(set.intersection(*(set(v) for side in vectors.values() for v in side.values())))
     m = {side: np.array([[v[t] for t in tasks] for v in side_v.values()]) for side, side_v in vectors.items()}
     kept, kept_tasks, dropped = run_stats.common_tasks(m, tasks)
