@@ -53,7 +53,7 @@ def _is_command(module: str) -> bool:
 
 
 def test_no_command_module_imports_another():
-    commands = [p for p in (SERVICES / "cli").glob("*.py") if p.stem not in ("__init__", "common")]
+    commands = [p for p in (SERVICES / "cli").glob("*.py") if p.stem not in ("__init__", "__main__", "common")]
     assert len(commands) >= 8, "the command modules moved: update this test"
     for path in commands:
         me = module_name(path)
