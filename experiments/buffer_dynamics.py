@@ -26,6 +26,8 @@ import pathlib
 
 import numpy as np
 
+from confirmation import parse_seeds
+
 SERIES = ("buffer/size", "buffer/mean_score", "buffer/replay_effective_levels", "buffer/replay_fraction",
           "lifetime/regret", "lifetime/score", "lifetime/a2c_normalized_return", "validation/gridworld_iqm")
 
@@ -45,11 +47,6 @@ def parse_campaign(text: str) -> tuple[str, pathlib.Path]:
     if not sep or not (pathlib.Path(path) / "mlflow.db").is_file():
         raise argparse.ArgumentTypeError(f"{text!r}: expected ARM=DIR with DIR/mlflow.db")
     return arm, pathlib.Path(path)
-
-
-def parse_seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def main(argv=None) -> None:

@@ -97,7 +97,7 @@ def check_train_tree(tree: pathlib.Path, tiny: bool, commit: str = TRAIN_COMMIT)
     return {"train_commit": head, "core_tree": _git(tree, "rev-parse", "HEAD:groove_core")}
 
 
-def _cli(tree: pathlib.Path, argv: list[str], log: pathlib.Path, home: pathlib.Path) -> int:
+def tree_cli(tree: pathlib.Path, argv: list[str], log: pathlib.Path, home: pathlib.Path) -> int:
     """``groove ARGV`` as the tree's own code runs it (its directory first on the path)."""
     env = {**os.environ, "PYTHONPATH": str(tree), "GROOVE_HOME": str(home)}
     with open(log, "a") as f:
@@ -136,12 +136,12 @@ def train(out: pathlib.Path, tree: pathlib.Path, arm: str, seed: int, plan: dict
         for o in [f"seed={seed}", f"curriculum.score={ARMS[arm]}", f"experiment={EXPERIMENT}", *plan["overrides"],
                   *ARM_OVERRIDES.get(arm, [])]:
             argv += ["-o", o]
-    if _cli(tree, argv, d / "train.log", home) != 0:
+    if tree_cli(tree, argv, d / "train.log", home) != 0:
         raise SystemExit(f"{run_name(arm, seed)}: groove train exited non-zero; see {d / 'train.log'}")
     etas = {}
     for which, name in (("best", "eta_best.groove"), ("latest", "eta_last.groove")):
         path = d / name
-        if _cli(tree, ["export-eta", "--checkpoint", str(ckpt.resolve()), "--which", which, "--out",
+        if tree_cli(tree, ["export-eta", "--checkpoint", str(ckpt.resolve()), "--which", which, "--out",
                        str(path.resolve())], d / "train.log", home) != 0:
             raise SystemExit(f"{run_name(arm, seed)}: export-eta --which {which} failed; see {d / 'train.log'}")
         etas[which] = {"file": name, "sha256": sha256(path), "bytes": path.stat().st_size}

@@ -58,17 +58,21 @@ def task_vector(result: dict, norm: str) -> dict[str, float]:
 def load_runs(confirm: pathlib.Path, first: pathlib.Path | None, set_name: str, which: str,
               pooled: bool) -> dict[str, dict[str, dict]]:
     """arm -> run name -> result, for the runs that have this set scored."""
+    out = read_runs(confirm, CONFIRM_SEEDS, f"{set_name}.{which}.json")
+    if pooled and first is not None:
+        for arm, runs in read_runs(first, FIRST_SEEDS, "mazes.json").items():
+            out[arm].update(runs)
+    return out
+
+
+def read_runs(root: pathlib.Path, seeds, filename: str) -> dict[str, dict[str, dict]]:
+    """arm -> run name -> ``root/runs/<arm>-<seed>/<filename>``, for the runs that have it."""
     out: dict[str, dict[str, dict]] = {a: {} for a in ARMS}
     for arm in ARMS:
-        for seed in CONFIRM_SEEDS:
-            f = confirm / "runs" / f"{arm}-{seed}" / f"{set_name}.{which}.json"
+        for seed in seeds:
+            f = root / "runs" / f"{arm}-{seed}" / filename
             if f.exists():
                 out[arm][f"{arm}-{seed}"] = json.loads(f.read_text())
-        if pooled and first is not None:
-            for seed in (0, 1, 2):
-                f = first / "runs" / f"{arm}-{seed}" / "mazes.json"
-                if f.exists():
-                    out[arm][f"{arm}-{seed}"] = json.loads(f.read_text())
     return out
 
 
@@ -131,12 +135,7 @@ def first_campaign(first: pathlib.Path) -> dict:
     (MinAtar has none)."""
     out = {"seeds": list(FIRST_SEEDS), "sets": {}}
     for set_name, alt in FIRST_SETS.items():
-        runs = {a: {} for a in ARMS}
-        for arm in ARMS:
-            for seed in FIRST_SEEDS:
-                f = first / "runs" / f"{arm}-{seed}" / f"{set_name}.json"
-                if f.exists():
-                    runs[arm][f"{arm}-{seed}"] = json.loads(f.read_text())
+        runs = read_runs(first, FIRST_SEEDS, f"{set_name}.json")
         norms = ("a2c",) if set_name == "minatar" else NORMALISATIONS
         out["sets"][set_name] = {n: analyse(runs, n, alt) for n in norms}
     return out

@@ -4,7 +4,7 @@
         [--preset cpu] [--steps 60] [-o curriculum.score=algorithmic_regret ...] [--out DIR]
 
 Each tree trains ``--steps`` meta-steps of ``--preset`` at one seed with its own code
-(``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
+(`confirmation.tree_cli`: ``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
 checkpoint directory), exports its last η, and the η of every tree are compared leaf by leaf
 (this checkout's reader loads the η files: the format is stable across the trees compared).
 One JSON line per tree, then one line with the largest absolute difference of each leaf
@@ -22,29 +22,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from confirmation import tree_cli
+
 
 def train(tree: Path, work: Path, preset: str, steps: int, seed: int, overrides: list[str]) -> Path:
     """The η file of ``steps`` meta-steps trained by ``tree``'s code."""
-    env = {**os.environ, "PYTHONPATH": str(tree), "GROOVE_HOME": str(work / "home")}
     ckpt, eta = work / "ckpt", work / "eta.groove"
     argv = ["train", "--preset", preset, "--checkpoint-dir", str(ckpt), "--tracking-uri",
             f"sqlite:///{work / 'mlflow.db'}", "-o", f"seed={seed}", "-o", f"max_steps={steps}",
             "-o", f"checkpoint_every={steps}", "-o", f"metatest_every={100 * steps}"]
     for o in overrides:
         argv += ["-o", o]
-    with open(work / "log", "w") as log:
-        for args in (argv, ["export-eta", "--checkpoint", str(ckpt), "--which", "latest", "--out", str(eta)]):
-            if subprocess.call([sys.executable, "-m", "services.cli", *args], cwd=tree, env=env, stdout=log,
-                               stderr=subprocess.STDOUT) != 0:
-                raise SystemExit(f"{tree}: groove {args[0]} failed; see {work / 'log'}")
+    for args in (argv, ["export-eta", "--checkpoint", str(ckpt), "--which", "latest", "--out", str(eta)]):
+        if tree_cli(tree, args, work / "log", work / "home") != 0:
+            raise SystemExit(f"{tree}: groove {args[0]} failed; see {work / 'log'}")
     return eta
 
 
