@@ -2,6 +2,7 @@
 
     python experiments/same_training.py --trees /work/frozen/train_e360fff5 /work/main \
         [--preset cpu] [--steps 60] [-o curriculum.score=algorithmic_regret ...] [--out DIR]
+    python experiments/same_training.py --eta-files A.groove B.groove ...
 
 Each tree trains ``--steps`` meta-steps of ``--preset`` at one seed with its own code
 (`confirmation.tree_cli`: ``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
@@ -16,6 +17,11 @@ arm's controls, with nothing but the arm's own change between them. A run long e
 lifetimes to end, the buffer to fill past ``min_fill`` and replays to start (60 steps of the
 `cpu` preset: about 50 ended lifetimes, 35 stored levels) covers the curriculum's code too;
 the validation meta-test is pushed past the run so that only training is compared.
+
+``--eta-files`` compares η files already trained (the first is the reference), with nothing
+trained: a whole campaign run of one commit against the same (arm, seed) of another, e.g. a
+fidelity campaign's control run against the confirmation's, where 60 steps would leave the
+late steps unchecked.
 """
 
 from __future__ import annotations
@@ -53,15 +59,38 @@ def leaves(eta_file: Path) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(metatest.load_eta_file(eta_file).eta)]
 
 
+def max_abs_diffs(ref: list[np.ndarray], others: list[list[np.ndarray]]) -> tuple[list, bool]:
+    """Each other η's largest |difference| per leaf against ``ref`` (None where the shapes or
+    the leaf count differ), and whether every one is exactly 0."""
+    diffs = [[float(np.max(np.abs(a - b))) if a.shape == b.shape else None for a, b in zip(ref, other)]
+             if len(other) == len(ref) else None for other in others]
+    return diffs, all(d is not None and all(x == 0.0 for x in d) for d in diffs)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trees", nargs="+", required=True, type=Path, help="git worktrees; the first is the reference")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--trees", nargs="+", type=Path, help="git worktrees; the first is the reference")
+    what.add_argument("--eta-files", nargs="+", type=Path, help="η files to compare, trained already; the first is "
+                                                                 "the reference")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("-o", "--override", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, default=None, help="keep each tree's run here (default: a temporary directory)")
     args = p.parse_args(argv)
+    if args.eta_files:
+        missing = [f for f in args.eta_files if not f.is_file()]
+        if missing:
+            p.error(f"--eta-files: {missing[0]} is not a file")
+        try:
+            got = [leaves(f) for f in args.eta_files]
+        except ValueError as e:  # not an η file, or a damaged one
+            p.error(f"--eta-files: {e}")
+        diffs, same = max_abs_diffs(got[0], got[1:])
+        print(json.dumps({"eta_files": [str(f) for f in args.eta_files], "max_abs_diff_per_leaf": diffs,
+                          "identical": same}), flush=True)
+        return
     for tree in args.trees:
         if not (tree / "services").is_dir():
             p.error(f"--trees: {tree} is not a groove checkout")
@@ -75,10 +104,7 @@ def main(argv=None) -> None:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True).stdout.strip()
         got.append(leaves(train(tree.resolve(), work.resolve(), args.preset, args.steps, args.seed, args.override)))
         print(json.dumps({"tree": str(tree), "commit": commit, "leaves": len(got[-1])}), flush=True)
-    ref = got[0]
-    diffs = [[float(np.max(np.abs(a - b))) if a.shape == b.shape else None for a, b in zip(ref, other)]
-             if len(other) == len(ref) else None for other in got[1:]]
-    same = all(d is not None and all(x == 0.0 for x in d) for d in diffs)
+    diffs, same = max_abs_diffs(got[0], got[1:])
     print(json.dumps({"preset": args.preset, "steps": args.steps, "seed": args.seed, "overrides": args.override,
                       "max_abs_diff_per_leaf": diffs, "identical": same}), flush=True)
 
