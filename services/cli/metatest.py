@@ -82,8 +82,8 @@ def add_parser(sub) -> None:
     p.add_argument("--address", default=None,
                    help="Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT); default: start a local one")
     p.add_argument("--in-process", action="store_true", help="run every task in this process, without Ray")
-    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: the training run's, "
-                   "else the sqlite store under the groove home)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: the training run's where "
+                   "this machine has it, else the sqlite store under the groove home)")
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     p.add_argument("--json", default=None, metavar="FILE", help="write the result to FILE")
     p.set_defaults(run=run)
@@ -259,7 +259,7 @@ def run(args) -> int:
     method = args.method or source.method
 
     client = run_id = None
-    uri = args.tracking_uri or source.tracking_uri or paths.default_tracking_uri()
+    uri = args.tracking_uri or _training_store(source) or paths.default_tracking_uri()
     if not args.no_mlflow:
         from services import tracking
 
@@ -335,6 +335,19 @@ def _default_source():
 
     job = config.resolve()
     return Source(rule=job.lpg, eta=None, method="untrained", seed=job.seed)
+
+
+def _training_store(source) -> str | None:
+    """The training run's MLflow store, when this machine has it. An η file is portable: one
+    trained elsewhere names a sqlite store that is not here, and its result then goes to the
+    default store, with a line that says so (a store that is here but unreadable still fails)."""
+    uri = source.tracking_uri
+    db = paths.sqlite_path(uri) if uri else None
+    if db is not None and not db.parent.is_dir():
+        print(f"groove metatest: the training run's MLflow store ({uri}) is not on this machine; "
+              "logging to the default store", flush=True)
+        return None
+    return uri
 
 
 def _start_run(client, uri, args, requests, source, method) -> str:

@@ -23,7 +23,7 @@ from groove_core.evaluation import suites
 from groove_core.evaluation.suites import Budget
 from groove_core.lpg.rule import LPGRule
 from groove_core.metatrain import trainer_for
-from groove_core.portable import untrained_eta
+from groove_core.portable import export_eta, untrained_eta
 from services.config import job as config
 from services import checkpoints, metatest, tracking
 from services.runtime import paths
@@ -227,6 +227,11 @@ def test_ray_tasks_match_the_in_process_run(ray_cluster, gridworld, eta):
 # -- the CLI ----------------------------------------------------------------------------------
 
 
+# Enough agent updates and evaluation episodes that A2C beats the random policy on heldout_001
+# (with CLI_TINY's 2 updates it may not, and an unnormalisable level has no aggregate to log).
+ENOUGH = ["--seeds", "2", "--updates", "30", "--num-envs", "8", "--eval-episodes", "16", "--baseline-seeds", "1"]
+
+
 @pytest.fixture(scope="module")
 def training_run(home, tmp_path_factory):
     """A real checkpoint of the smoke preset (η perturbed, as if trained) whose meta names
@@ -245,6 +250,22 @@ def training_run(home, tmp_path_factory):
     return directory, run_id, client, job, state.eta, trained.eta
 
 
+def test_an_eta_file_from_another_machine_logs_to_the_default_store(training_run, tmp_path):
+    # An η file names the store it was trained with; on another machine that store is absent,
+    # and the result goes to this machine's default store instead of failing.
+    _, _, client, job, _, trained = training_run
+    elsewhere = "sqlite:////nonexistent-groove-host/mlflow.db"
+    eta_file = export_eta(tmp_path / "eta.groove", job.lpg, trained,
+                          source={"method": "groove", "run_id": "0" * 32, "tracking_uri": elsewhere, "step": 7})
+    code, stdout, err = cli("metatest", "--eta", str(eta_file), "--suite", "gridworld", "--envs", "heldout_001",
+                            *ENOUGH, "--in-process")
+    assert code == 0, err
+    assert f"the training run's MLflow store ({elsewhere}) is not on this machine" in stdout
+    run_id = stdout.split("MLflow run ")[1].split()[0]
+    run = client.get_run(run_id)  # in the default store, a run of its own (its parent is not here)
+    assert run.info.status == "FINISHED" and "mlflow.parentRunId" not in run.data.tags
+
+
 def test_untrained_is_the_eta_training_started_from(training_run):
     directory, _, _, job, initial, trained = training_run
     src = metatest.load_checkpoint(directory)
@@ -257,10 +278,7 @@ def test_untrained_is_the_eta_training_started_from(training_run):
 def test_cli_end_to_end_child_run_export_and_eta_file(training_run, tmp_path):
     directory, parent, client, *_ = training_run
     out = tmp_path / "gw.json"
-    # Enough agent updates and evaluation episodes that A2C beats the random policy on
-    # this level (with CLI_TINY's 2 updates it may not, and an unnormalisable level has no
-    # aggregate to log).
-    enough = ["--seeds", "2", "--updates", "30", "--num-envs", "8", "--eval-episodes", "16", "--baseline-seeds", "1"]
+    enough = ENOUGH
     code, stdout, err = cli("metatest", "--checkpoint", str(directory), "--suite", "gridworld", "--envs", "heldout_001",
                             *enough, "--in-process", "--json", str(out))
     assert code == 0, err
