@@ -98,9 +98,16 @@ def register_run(registrar, ckpt_dir: Path) -> list[tuple[str, str]]:
 
 
 def resolve_level(name: str, seed: int | None):
-    """``(level, seed)`` for a command-line level name; UsageError for anything else."""
+    """``(level, seed)`` for a command-line level name; UsageError for anything else. A
+    meta-test level (``maze_g1_007``, ``heldout_012``: `groove_core.evaluation.level_sets`)
+    is fixed by its name, so it takes no seed (returned as None)."""
     from groove_core.envs.levels import HANDCRAFTED_SPECS, parse_level
 
+    test_level = _metatest_level(name)
+    if test_level is not None:
+        if seed is not None:
+            raise UsageError(f"level {name!r} is a fixed meta-test level; --seed does not apply to it")
+        return test_level, None
     if name.startswith("random:"):
         text = name.split(":", 1)[1]
         try:
@@ -111,7 +118,8 @@ def resolve_level(name: str, seed: int | None):
             raise UsageError(f"level {name!r} carries its seed; --seed {seed} contradicts it")
         seed = own
     elif name != "random" and name not in HANDCRAFTED_SPECS:
-        choices = ", ".join([*HANDCRAFTED_SPECS, "random", "random:SEED"])
+        choices = ", ".join([*HANDCRAFTED_SPECS, "random", "random:SEED", "a meta-test level (maze_g1_007, "
+                             "maze7_g1_007, openmaze_g1_007, maze150_g1_007, heldout_012)"])
         raise UsageError(f"unknown level {name!r}; choose from {choices}")
     seed = 0 if seed is None else seed
     if not 0 <= seed < SEED_LIMIT:
@@ -120,6 +128,15 @@ def resolve_level(name: str, seed: int | None):
         return parse_level(name, seed), seed
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+def _metatest_level(name: str):
+    """The level of a Grid-World meta-test name (a maze or a held-out or validation level), or None."""
+    from groove_core.evaluation import level_sets
+
+    if level_sets.maze_parts(name) is None and level_sets.set_index(name) is None:
+        return None
+    return level_sets.gridworld_level(name)
 
 
 # A progress bar on stderr that stays out of the way of stdout's JSON. It appears only once

@@ -5,8 +5,10 @@
     groove levels optimal NAME [--seed S]           its exact optimal return, one JSON line
 
 NAME is a handcrafted level (dense, sparse, long, longer, long_dense), ``random`` or
-``random:SEED``. For a handcrafted level the seed places its start and objects; for
-``random`` it draws the level. Each command prints one JSON line naming the level and
+``random:SEED``, or a level of the meta-test's Grid-World sets (``maze_g1_007``,
+``maze7_g1_007``, ``openmaze_g1_007``, ``maze150_g1_007``, ``heldout_012``: the levels
+`groove metatest --envs` scores). For a handcrafted level the seed places its start and
+objects; for ``random`` it draws the level; a meta-test level is fixed by its name. Each command prints one JSON line naming the level and
 the seed that made it, so its output can be joined with other runs'.
 
 Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
@@ -42,7 +44,8 @@ def add_parser(sub) -> None:
 
 
 def _level_args(p) -> None:
-    p.add_argument("name", metavar="NAME", help="dense|sparse|long|longer|long_dense|random|random:SEED")
+    p.add_argument("name", metavar="NAME", help="dense|sparse|long|longer|long_dense|random|random:SEED, or a "
+                   "meta-test level (maze_g1_007, heldout_012)")
     p.add_argument(
         "--seed",
         type=int,
@@ -89,7 +92,7 @@ def run_show(args) -> int:
             from groove_core.envs.render import render_level
 
             title = (
-                f"{args.name}, seed {seed}: {int(level.height)}x{int(level.width)}, "
+                f"{args.name}{'' if seed is None else f', seed {seed}'}: {int(level.height)}x{int(level.width)}, "
                 f"{int(level.obj_valid.sum())} objects, max_steps {int(level.max_steps)}"
             )
             render_level(level, png, title=title)

@@ -11,6 +11,7 @@ from PIL import Image
 from groove_core.envs import render
 from groove_core.envs.levels import handcrafted_level, sample_level
 from groove_core.envs.optimal import optimal_return
+from groove_core.evaluation import level_sets
 from cli_checks import one_json_line, one_line_error, run_cli
 
 
@@ -61,6 +62,7 @@ def test_show_writes_a_png(capsys, tmp_path):
         (["optimal", "random:abc"], "random:SEED"),
         (["optimal", "dense", "--seed", "-1"], "out of range"),
         (["optimal", "random:3", "--seed", "4"], "contradicts"),
+        (["optimal", "maze_g1_007", "--seed", "4"], "--seed does not apply"),
         (["optimal", "dense", "--seed", "x"], "invalid int value"),
         (["show", "dense"], "--png"),
         (["frobnicate"], "invalid choice"),
@@ -106,3 +108,21 @@ def test_show_writes_the_layout_as_json(capsys, tmp_path):
     assert len(set(cells)) == 8 and all(d["walls"][r][c] == 0 for r, c in cells)
     assert {o["reward"] for o in d["objects"]} == {1.0, -1.0}
     assert set(d["objects"][0]) == {"cell", "reward", "p_terminate", "p_respawn"}
+
+
+def test_meta_test_levels_are_the_ones_metatest_scores(capsys, tmp_path):
+    # The mazes and held-out levels a result names can be drawn and solved by the same name.
+    out_file = tmp_path / "maze.json"
+    code, out, err = run(capsys, "show", "maze_g1_007", "--json", str(out_file))
+    assert code == 0, err
+    assert one_json_line(out) == {"level": "maze_g1_007", "seed": None, "json": str(out_file)}
+    d = json.loads(out_file.read_text())
+    assert d["height"] == d["width"] == 13 and d["lifetime"] == 1000
+    walls = sum(map(sum, d["walls"]))
+    assert 0.4 < walls / 169 < 0.7  # a maze, not an open grid
+    code, out, _ = run(capsys, "show", "openmaze_g1_007", "--json", str(out_file))
+    assert code == 0 and sum(map(sum, json.loads(out_file.read_text())["walls"])) == 0
+    code, out, _ = run(capsys, "optimal", "heldout_012")
+    want = float(jax.jit(optimal_return)(level_sets.gridworld_level("heldout_012")))
+    assert code == 0 and one_json_line(out) == {"level": "heldout_012", "seed": None,
+                                                "optimal_return": pytest.approx(want, rel=1e-6)}
