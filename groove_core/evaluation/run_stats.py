@@ -37,8 +37,17 @@ def _flat(m: np.ndarray) -> np.ndarray:
 
 
 def iqm(m) -> float:
-    """Mean of the middle 50 % of all (run, task) scores (rliable's IQM)."""
-    return float(sps.trim_mean(_flat(m), 0.25))
+    """Mean of the middle 50 % of all (run, task) scores (rliable's IQM).
+
+    `scipy.stats.trim_mean(x, 0.25)` computed as it computes it (the same cut and the same
+    partition, so the same float), without its per-call argument handling, which took 95 % of
+    a bootstrap's time: every resample of every interval calls this."""
+    x = _flat(m)
+    if x.size == 0 or np.isnan(x).any():
+        return float("nan")
+    lo = int(0.25 * x.size)
+    hi = x.size - lo
+    return float(np.mean(np.partition(x, (lo, hi - 1))[lo:hi]))
 
 
 def mean(m) -> float:

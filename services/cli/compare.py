@@ -1,7 +1,7 @@
 """`groove compare`: methods side by side, from `groove metatest` results.
 
-    groove compare A B [...] [--labels L1,L2,...] [--suite S] [--tracking-uri URI]
-                   [--out FILE.png] [--json FILE]
+    groove compare A B [...] [--labels L1,L2,...] [--suite S] [--normalisation own|optimal]
+                   [--tracking-uri URI] [--out FILE.png] [--json FILE]
 
 Each input is a metatest JSON file (one suite's result, or ``--suite all``'s object of
 them) or the MLflow run id of a metatest run (its ``metatest/metatest.json`` artifact).
@@ -9,6 +9,8 @@ Inputs are grouped into methods by ``--labels`` (one per input) or else by each
 result's arm (``source.arm`` where the result names one, else its ``method``). Each input
 is one meta-training run. Methods are compared on the tasks every input has and every
 method can normalise: a task one method cannot score is dropped for all, and listed.
+Scores are each result's own normalisation (A2C's on Grid-World) or, with
+``--normalisation optimal`` (Grid-World only), (R − random) / (V* − random), V* the DP optimum.
 
 Prints, per suite, IQM, mean, median and optimality gap with rliable's stratified 95 % CIs
 per method (labelled *within-run*: they resample agent seeds within each task, the spread
@@ -16,7 +18,9 @@ of one run's evaluation), and on how many tasks each method's mean score beats t
 others' (the paper's "39 of 57 games"). When two methods have two or more runs each, the
 comparison that matters between arms follows: whole runs resampled (`run_stats`), the
 difference's interval, the exact permutation test and Welch's t over per-run IQMs.
-Writes a PNG per suite (aggregate intervals above, per-task bars below).
+Writes a PNG per suite: aggregate intervals above, per-task bars below. When every method
+has two or more runs the intervals drawn are the run-level ones, with each run's own
+aggregate as a point; otherwise the within-run ones, labelled so.
 
 Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
 that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
@@ -34,21 +38,28 @@ import numpy as np
 
 from groove_core.evaluation.stats import AGGREGATES
 from services.cli.common import looks_like_run_id
+from services.metatest.results import SCORE_KEYS
 from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, UsageError, check_writable, one_line
 
 TIE = 1e-9
+PANEL_TITLES = {"optimality_gap": "optimality gap", "share_below_75": "share of tasks under 0.75"}
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("compare", help="compare metatest results of several methods (table and PNG)",
                        description="Compare `groove metatest` results of several methods on the tasks they share: "
-                       "IQM, mean, median and optimality gap with stratified-bootstrap CIs, and where one beats another.")
+                       "IQM, mean, median and optimality gap with stratified-bootstrap CIs, and where one beats "
+                       "another; with two or more runs per method, intervals over runs and the permutation test "
+                       "between them.")
     p.add_argument("inputs", nargs="+", metavar="RESULT", help="metatest JSON files or MLflow run ids")
     p.add_argument("--labels", default=None, metavar="L1,L2,...",
                    help="the method of each input, in order (default: each result's method)")
     p.add_argument("--suite", default=None, choices=("gridworld", "minatar", "atari"),
                    help="compare this suite only (default: every suite the inputs share)")
+    p.add_argument("--normalisation", default="own", choices=tuple(SCORE_KEYS),
+                   help="own: each result's normaliser (A2C on Grid-World); optimal: (R − random) / (V* − random), "
+                   "V* the DP optimum (Grid-World only; needs no antagonist, drops no level)")
     p.add_argument("--tracking-uri", default=None, help="MLflow store of run-id inputs")
     p.add_argument("--out", default="compare.png", metavar="FILE.png",
                    help="the figure (several suites: FILE_<suite>.png); default compare.png")
@@ -108,30 +119,42 @@ def group(inputs: list[dict[str, dict]], labels: list[str] | None) -> dict[str, 
 # -- the comparison -------------------------------------------------------------------------
 
 
-def _scores(result: dict, tasks: list[str]) -> np.ndarray:
+def _scores(result: dict, tasks: list[str], normalisation: str) -> np.ndarray:
     from services.metatest import score_matrix
 
-    return score_matrix(result, tasks)
+    try:
+        return score_matrix(result, tasks, SCORE_KEYS[normalisation])
+    except KeyError:
+        where = result.get("checkpoint") or result.get("method")
+        raise UsageError(f"--normalisation {normalisation}: the {result['suite']} result of {where} has no such "
+                         "scores (only Grid-World results carry the optimal normalisation)") from None
 
 
-def compare_suite(methods: dict[str, list[dict]], reps: int = 2000) -> dict:
+def _run_rows(results: list[dict], common: list[str], keep: np.ndarray, normalisation: str) -> np.ndarray:
+    """``[runs, tasks]``: each input (one run) with its agent seeds averaged per task."""
+    return np.stack([np.nanmean(_scores(r, common, normalisation)[:, keep], axis=0) for r in results])
+
+
+def compare_suite(methods: dict[str, list[dict]], reps: int = 2000, normalisation: str = "own") -> dict:
     """Aggregates per method over the tasks all inputs share and all methods normalise;
-    per-task mean scores; pairwise task wins."""
-    from groove_core.evaluation import stats
+    per-task mean scores; pairwise task wins; with two or more runs in every method, each
+    method's run-level aggregates (``run_level``) and, for two methods, the test between them."""
+    from groove_core.evaluation import run_stats, stats
 
     results = [r for rs in methods.values() for r in rs]
     common = [t for t in results[0]["envs"] if all(t in r["envs"] for r in results)]
     if not common:
         raise UsageError(f"suite {results[0]['suite']}: the inputs share no environment")
-    matrices = {m: np.concatenate([_scores(r, common) for r in rs], axis=0) for m, rs in methods.items()}
+    matrices = {m: np.concatenate([_scores(r, common, normalisation) for r in rs], axis=0) for m, rs in methods.items()}
     keep = np.ones(len(common), bool)
     for mat in matrices.values():
         keep &= ~np.any(np.isnan(mat), axis=0)
     tasks = [t for t, k in zip(common, keep) if k]
     if not tasks:
         raise UsageError(f"suite {results[0]['suite']}: no shared environment can be normalised for every method")
-    out = {"suite": results[0]["suite"], "tasks": tasks, "dropped_tasks": [t for t, k in zip(common, keep) if not k],
-           "methods": {}, "wins": {}}
+    out = {"suite": results[0]["suite"], "normalisation": normalisation,
+           "normalizer": "optimal" if normalisation == "optimal" else results[0].get("normalizer"), "tasks": tasks,
+           "dropped_tasks": [t for t, k in zip(common, keep) if not k], "methods": {}, "wins": {}}
     for m, mat in matrices.items():
         mat = mat[:, keep]
         agg = stats.aggregate(mat, reps=reps)
@@ -150,23 +173,18 @@ def compare_suite(methods: dict[str, list[dict]], reps: int = 2000) -> dict:
             if a == b:
                 continue
             pa, pb = np.array(out["methods"][a]["per_task"]), np.array(out["methods"][b]["per_task"])
-            out["wins"][f"{a} vs {b}"] = {"wins": int(np.sum(pa > pb + TIE)), "ties": int(np.sum(np.abs(pa - pb) <= TIE)),
-                                          "of": len(tasks)}
-    if len(names) == 2 and all(len(methods[m]) >= 2 for m in names):
-        out["between_runs"] = between_runs(methods, common, keep, names)
+            out["wins"][f"{a} vs {b}"] = {"wins": int(np.sum(pa > pb + TIE)),
+                                          "ties": int(np.sum(np.abs(pa - pb) <= TIE)), "of": len(tasks)}
+    if all(len(rs) >= 2 for rs in methods.values()):
+        rows = {m: _run_rows(rs, common, keep, normalisation) for m, rs in methods.items()}
+        if len(names) == 2:
+            out["between_runs"] = {"arms": names, **run_stats.compare(rows[names[0]], rows[names[1]])}
+            out["run_level"] = dict(zip(names, (out["between_runs"]["a"], out["between_runs"]["b"])))
+        else:
+            out["run_level"] = {m: run_stats.run_bootstrap(rows[m]) for m in names}
     settings = {(r.get("updates"), r.get("num_envs"), r.get("eval_episodes")) for r in results}
     out["mixed_budgets"] = len(settings) > 1
     return out
-
-
-def between_runs(methods: dict[str, list[dict]], common: list[str], keep: np.ndarray, names: list[str]) -> dict:
-    """The first method against the second with the run as the unit: each input's agent
-    seeds averaged per task, one row per run."""
-    from groove_core.evaluation import run_stats
-
-    a, b = ([np.nanmean(_scores(r, common)[:, keep], axis=0) for r in methods[m]] for m in names)
-    c = run_stats.compare(np.stack(a), np.stack(b))
-    return {"arms": names, **c}
 
 
 def format_comparison(c: dict) -> str:
@@ -181,10 +199,12 @@ def format_comparison(c: dict) -> str:
         return f"{v:6.3f} [{ci[0]:6.3f}, {ci[1]:6.3f}]"
 
     head = f"{'method':<{width}} {'runs':>4} {'seeds':>5}  " + "  ".join(f"{k:<24}" for k in AGGREGATES)
-    lines = [f"{c['suite']}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs: the spread within runs)", head,
+    lines = [f"{c['suite']}, {_score_label(c)}: {len(c['tasks'])} tasks (95% stratified-bootstrap CIs: the spread "
+             "within runs)", head,
              "-" * len(head)]
     for m, v in c["methods"].items():
-        lines.append(f"{m:<{width}} {v['runs']:>4} {v['seeds']:>5}  " + "  ".join(f"{cell(m, k):<24}" for k in AGGREGATES))
+        cells = "  ".join(f"{cell(m, k):<24}" for k in AGGREGATES)
+        lines.append(f"{m:<{width}} {v['runs']:>4} {v['seeds']:>5}  {cells}")
     for pair, w in c["wins"].items():
         a, b = pair.split(" vs ")
         lines.append(f"{a} beats {b} on {w['wins']} of {w['of']} tasks (ties {w['ties']})")
@@ -206,6 +226,22 @@ def _format_between_runs(r: dict) -> list[str]:
             f"Welch p = {d['welch']['p']:.4f}"]
 
 
+def _score_label(c: dict) -> str:
+    return {"optimal": "optimal-normalised", "a2c": "A2C-normalised"}.get(c.get("normalizer"),
+                                                                         f"{c.get('normalizer')}-normalised")
+
+
+def _interval_panels(c: dict) -> tuple[tuple[str, ...], dict, str]:
+    """What the top row draws: the run-level aggregates, intervals and per-run points when
+    every method has runs to resample (the spread between meta-training seeds), else the
+    within-run (stratified) ones; with the title's note on which."""
+    from groove_core.evaluation import run_stats
+
+    if "run_level" in c:
+        return run_stats.AGGREGATES, c["run_level"], "95% CI over runs; dots: each run"
+    return AGGREGATES, c["methods"], "95% CI within runs"
+
+
 def plot_comparison(c: dict, path: Path) -> Path:
     """The aggregates with their CIs, and the per-task scores; PNG (150 dpi) and SVG."""
     from services.metatest import figures
@@ -213,16 +249,22 @@ def plot_comparison(c: dict, path: Path) -> Path:
     plt = figures.pyplot()
     methods = list(c["methods"])
     n_tasks = len(c["tasks"])
+    names, values, note = _interval_panels(c)
     fig = plt.figure(figsize=(max(10, 0.25 * n_tasks * len(methods) + 2), 6.5))
-    grid = fig.add_gridspec(2, len(AGGREGATES), height_ratios=[1, 1.3])
-    for j, k in enumerate(AGGREGATES):
+    grid = fig.add_gridspec(2, len(names), height_ratios=[1, 1.3])
+    for j, k in enumerate(names):
         ax = fig.add_subplot(grid[0, j])
         for i, m in enumerate(methods):
-            v, (lo, hi) = c["methods"][m][k], c["methods"][m][k + "_ci"]
-            ax.barh(i, hi - lo, left=lo, height=0.6, color=figures.color(m, i), alpha=0.6)
+            v, ci = values[m][k], values[m][k + "_ci"]
+            if ci is not None and all(math.isfinite(x) for x in ci):
+                ax.barh(i, ci[1] - ci[0], left=ci[0], height=0.6, color=figures.color(m, i), alpha=0.45)
             ax.plot([v, v], [i - 0.3, i + 0.3], color="k", lw=1.5)
+            points = values[m].get(k + "_per_run")
+            if points:
+                ax.scatter(points, np.full(len(points), i), s=14, color=figures.color(m, i), edgecolor="k",
+                           linewidth=0.5, zorder=3)
         ax.set_yticks(range(len(methods)), [figures.label(m) for m in methods] if j == 0 else [""] * len(methods))
-        ax.set_title(k.replace("_", " ") + " (95% CI)", fontsize=10)
+        ax.set_title(f"{PANEL_TITLES.get(k, k.replace('_', ' '))} ({note})", fontsize=9)
         ax.tick_params(labelsize=8)
     ax = fig.add_subplot(grid[1, :])
     width = 0.8 / len(methods)
@@ -231,11 +273,19 @@ def plot_comparison(c: dict, path: Path) -> Path:
         v = c["methods"][m]
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, v["per_task"], width, yerr=v["per_task_se"],
                label=figures.label(m), color=figures.color(m, i), alpha=0.85, error_kw={"lw": 0.6})
-    figures.a2c_line(ax)
+    if c.get("normalizer") == "a2c":
+        figures.a2c_line(ax)
     ax.set_xticks(x, c["tasks"], rotation=90, fontsize=7 if n_tasks > 20 else 9)
-    ax.set_ylabel("A2C-normalised score")
+    ax.set_ylabel(f"{_score_label(c)} score (mean ± se over seeds)")
     ax.legend(fontsize=8)
-    fig.suptitle(f"{c['suite']}: {' vs '.join(figures.label(m) for m in methods)} over {n_tasks} tasks", fontsize=11)
+    title = f"{c['suite']}: {' vs '.join(figures.label(m) for m in methods)} over {n_tasks} tasks, {_score_label(c)}"
+    if "between_runs" in c:
+        a, b = c["between_runs"]["arms"]
+        d = c["between_runs"]["difference"]["iqm"]
+        ci = f" [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]" if d["ci"] else ""
+        title += (f"\nIQM {figures.label(a)} − {figures.label(b)} {d['value']:+.3f}{ci} over runs; "
+                  f"one-sided permutation p = {d['permutation']['p']:.3f}")
+    fig.suptitle(title, fontsize=11)
     return figures.save(fig, path)[0]
 
 
@@ -264,7 +314,7 @@ def run(args) -> int:
         raise UsageError("no suite has results of two or more methods to compare (see --labels)")
     comparisons = {}
     for suite, methods in grouped.items():
-        c = compare_suite(methods)
+        c = compare_suite(methods, normalisation=args.normalisation)
         comparisons[suite] = c
         png = out_png if len(grouped) == 1 else out_png.with_name(f"{out_png.stem}_{suite}{out_png.suffix or '.png'}")
         try:

@@ -38,6 +38,7 @@ from services.metatest.plan import (  # noqa: F401
 )
 from services.metatest.plots import write_plots  # noqa: F401
 from services.metatest.results import (  # noqa: F401
+    SCORE_KEYS,
     format_table,
     json_safe,
     score_matrix,

@@ -105,10 +105,17 @@ def json_safe(x):
     return x
 
 
-def score_matrix(result: dict, envs: list[str] | None = None) -> np.ndarray:
-    """``[seeds, envs]`` normalised scores of a result (null → NaN)."""
+# The normalisations a result carries per seed: its own (``result["normalizer"]``: A2C's on
+# Grid-World) and, on Grid-World only, (R − random) / (V* − random) with V* the DP optimum,
+# which needs no antagonist and so drops no level.
+SCORE_KEYS = {"own": "normalized", "optimal": "normalized_optimal"}
+
+
+def score_matrix(result: dict, envs: list[str] | None = None, key: str = "normalized") -> np.ndarray:
+    """``[seeds, envs]`` normalised scores of a result (null → NaN), from each env's ``key``
+    (`SCORE_KEYS`); KeyError names an env that lacks it."""
     names = envs if envs is not None else list(result["envs"])
-    cols = [as_array(result["envs"][n]["normalized"]) for n in names]
+    cols = [as_array(result["envs"][n][key]) for n in names]
     return np.stack(cols, axis=1)
 
 

@@ -122,3 +122,15 @@ def test_optimal_normalisation_needs_no_antagonist():
     assert stats.optimal_normalized(0.272, 0.9, 0.160) == pytest.approx(0.112 / 0.74)
     assert stats.optimal_normalized(0.9, 0.9, 0.160) == pytest.approx(1.0)
     assert np.isnan(stats.optimal_normalized(0.1, 0.1, 0.1))
+
+
+def test_iqm_is_scipys_trim_mean_to_the_bit():
+    # run_stats.iqm skips scipy's argument handling for speed; it must stay scipy's value exactly
+    # (committed reports are reproduced byte for byte), ties and odd sizes included.
+    from scipy import stats as sps
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 4, 5, 7, 64, 65, 320, 321):
+        for x in (rng.normal(size=n), rng.integers(0, 3, size=n).astype(float)):
+            assert run_stats.iqm(x.reshape(1, -1)) == float(sps.trim_mean(x, 0.25))
+    assert np.isnan(run_stats.iqm(np.array([[0.5, np.nan, 1.0]])))

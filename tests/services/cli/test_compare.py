@@ -13,6 +13,7 @@ from PIL import Image
 
 from services.cli import compare as cli_compare
 from services.cli import main
+from cli_checks import one_line_error
 
 
 def result(method, scores: dict[str, list[float | None]], suite="minatar", updates=100):
@@ -154,3 +155,35 @@ def test_one_seed_prints_no_interval(tmp_path):
     code, out, err = cli(a, b, "--out", str(tmp_path / "c.png"))
     assert code == 0, err
     assert "n/a (1 seed)" in out and "[ 0.750" not in out
+
+
+def test_optimal_normalisation_and_run_level_panels(tmp_path):
+    # Grid-World results carry both normalisations; --normalisation optimal reads the DP one, and
+    # with two runs per method each method's run-level aggregates are kept for the figure.
+    def run(arm, a2c, opt):
+        r = result(arm, {t: [a2c + i, a2c + i] for i, t in enumerate("ab")}, suite="gridworld")
+        for i, t in enumerate("ab"):
+            r["envs"][t]["normalized_optimal"] = [opt + 0.1 * i, opt + 0.1 * i]
+        return r
+
+    paths = [write(tmp_path, f"{arm}{k}.json", run(arm, a2c, opt))
+             for arm, runs in (("groove", ((2.0, 0.6), (3.0, 0.8))), ("lpg", ((1.0, 0.2), (1.5, 0.4))))
+             for k, (a2c, opt) in enumerate(runs)]
+    out_json, png = tmp_path / "c.json", tmp_path / "c.png"
+    code, out, err = cli(*paths, "--normalisation", "optimal", "--out", str(png), "--json", str(out_json))
+    assert code == 0, err
+    c = json.loads(out_json.read_text())["gridworld"]
+    assert c["normalizer"] == "optimal" and "optimal-normalised" in out
+    assert c["run_level"]["groove"]["mean_per_run"] == pytest.approx([0.65, 0.85])
+    assert c["run_level"]["lpg"]["mean"] == pytest.approx(0.35)
+    assert c["between_runs"]["difference"]["mean"]["value"] == pytest.approx(0.75 - 0.35)
+    assert Image.open(png).size[0] > 300
+    code, _, err = cli(*paths, "--out", str(png), "--json", str(out_json))  # the results' own: A2C's
+    assert code == 0, err
+    assert json.loads(out_json.read_text())["gridworld"]["run_level"]["groove"]["mean"] == pytest.approx(3.0)
+
+
+def test_optimal_normalisation_needs_grid_world_results(files, tmp_path):
+    code, out, err = cli(files[0], files[2], "--normalisation", "optimal", "--out", str(tmp_path / "x.png"))
+    assert code == 2 and out == ""
+    assert "only Grid-World results carry the optimal normalisation" in one_line_error(err)
