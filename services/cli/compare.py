@@ -38,11 +38,13 @@ import numpy as np
 
 from groove_core.evaluation.stats import AGGREGATES
 from services.cli.common import looks_like_run_id
-from services.metatest.results import SCORE_KEYS
 from services.runtime import paths
 from services.runtime.errors import RuntimeFailure, UsageError, check_writable, one_line
 
 TIE = 1e-9
+# `services.metatest.results.SCORE_KEYS`'s names, spelt out: importing it here would import
+# numpy's and JAX's world for `groove --help` (test_cli checks that it does not).
+NORMALISATIONS = ("own", "optimal")
 PANEL_TITLES = {"optimality_gap": "optimality gap", "share_below_75": "share of tasks under 0.75"}
 
 
@@ -57,7 +59,7 @@ def add_parser(sub) -> None:
                    help="the method of each input, in order (default: each result's method)")
     p.add_argument("--suite", default=None, choices=("gridworld", "minatar", "atari"),
                    help="compare this suite only (default: every suite the inputs share)")
-    p.add_argument("--normalisation", default="own", choices=tuple(SCORE_KEYS),
+    p.add_argument("--normalisation", default="own", choices=NORMALISATIONS,
                    help="own: each result's normaliser (A2C on Grid-World); optimal: (R − random) / (V* − random), "
                    "V* the DP optimum (Grid-World only; needs no antagonist, drops no level)")
     p.add_argument("--tracking-uri", default=None, help="MLflow store of run-id inputs")
@@ -120,7 +122,7 @@ def group(inputs: list[dict[str, dict]], labels: list[str] | None) -> dict[str, 
 
 
 def _scores(result: dict, tasks: list[str], normalisation: str) -> np.ndarray:
-    from services.metatest import score_matrix
+    from services.metatest import SCORE_KEYS, score_matrix
 
     try:
         return score_matrix(result, tasks, SCORE_KEYS[normalisation])

@@ -187,3 +187,9 @@ def test_optimal_normalisation_needs_grid_world_results(files, tmp_path):
     code, out, err = cli(files[0], files[2], "--normalisation", "optimal", "--out", str(tmp_path / "x.png"))
     assert code == 2 and out == ""
     assert "only Grid-World results carry the optimal normalisation" in one_line_error(err)
+
+
+def test_the_normalisation_choices_are_the_keys_results_carry():
+    from services.metatest import SCORE_KEYS
+
+    assert cli_compare.NORMALISATIONS == tuple(SCORE_KEYS)
