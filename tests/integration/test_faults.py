@@ -22,6 +22,7 @@ from services.config import job as config
 from services.checkpoints import Checkpointer
 
 from cli_checks import signal_console_train
+from loud_skip import skip_loudly
 from store_template import fresh_store
 
 
@@ -149,9 +150,12 @@ def test_scorers_run_below_the_critical_path(engine):
     def niceness(actor):
         return os.getpriority(os.PRIO_PROCESS, ray.get(actor.pid.remote()))
 
-    # Ray starts its workers niced already (15 here); the kernel caps niceness at 19.
+    # Ray starts its workers niced already (15 here); the kernel caps niceness at 19, so under
+    # a niced pytest (`nice -n 5 pytest`) the learners are at 19 and nothing can sit below them.
     (base,) = {niceness(a) for a in (engine.workers.buffer, *engine.workers.learners)}
-    assert {niceness(s) for s in engine.scorers} == {min(base + SCORER_NICENESS, 19)} and base < 19
+    skip_loudly("the scorers' niceness check", f"the learners already run at niceness {base}, the kernel's "
+                "limit; run pytest un-niced" if base >= 19 else None)
+    assert {niceness(s) for s in engine.scorers} == {min(base + SCORER_NICENESS, 19)}
 
 
 def test_killed_scorer_is_replaced_and_its_jobs_rerun(engine):
