@@ -8,8 +8,9 @@ NAME is a handcrafted level (dense, sparse, long, longer, long_dense), ``random`
 ``random:SEED``, or a level of the meta-test's Grid-World sets (``maze_g1_007``,
 ``maze7_g1_007``, ``openmaze_g1_007``, ``maze150_g1_007``, ``heldout_012``: the levels
 `groove metatest --envs` scores). For a handcrafted level the seed places its start and
-objects; for ``random`` it draws the level; a meta-test level is fixed by its name. Each command prints one JSON line naming the level and
-the seed that made it, so its output can be joined with other runs'.
+objects; for ``random`` it draws the level; a meta-test level is fixed by its name. Each
+command prints one JSON line naming the level and the seed that made it (null for a
+meta-test level), so its output can be joined with other runs'.
 
 Imports of JAX, Ray, MLflow and the training code sit in the functions that use them, so
 that `groove --help` and a refused argument stay quick (`benchmarks/cli_latency.py`).
