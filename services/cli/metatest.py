@@ -258,11 +258,11 @@ def run(args) -> int:
             raise UsageError(f"--untrained: {e}") from None
     method = args.method or source.method
 
-    client = run_id = None
-    uri = args.tracking_uri or _training_store(source) or paths.default_tracking_uri()
+    client = run_id = uri = None
     if not args.no_mlflow:
         from services import tracking
 
+        uri = args.tracking_uri or _training_store(source) or paths.default_tracking_uri()
         if paths.sqlite_path(uri) is not None and uri == paths.default_tracking_uri():
             paths.groove_home().mkdir(parents=True, exist_ok=True)
         client = tracking.connect(uri)

@@ -264,6 +264,10 @@ def test_an_eta_file_from_another_machine_logs_to_the_default_store(training_run
     run_id = stdout.split("MLflow run ")[1].split()[0]
     run = client.get_run(run_id)  # in the default store, a run of its own (its parent is not here)
     assert run.info.status == "FINISHED" and "mlflow.parentRunId" not in run.data.tags
+    code, stdout, err = cli("metatest", "--eta", str(eta_file), "--suite", "gridworld", "--envs", "heldout_001",
+                            *ENOUGH, "--in-process", "--no-mlflow")
+    assert code == 0, err
+    assert "MLflow store" not in stdout and "MLflow run" not in stdout  # nothing is logged, and nothing said of it
 
 
 def test_untrained_is_the_eta_training_started_from(training_run):
