@@ -132,11 +132,6 @@ def _scores(result: dict, tasks: list[str], normalisation: str) -> np.ndarray:
                          "scores (only Grid-World results carry the optimal normalisation)") from None
 
 
-def _run_rows(results: list[dict], common: list[str], keep: np.ndarray, normalisation: str) -> np.ndarray:
-    """``[runs, tasks]``: each input (one run) with its agent seeds averaged per task."""
-    return np.stack([np.nanmean(_scores(r, common, normalisation)[:, keep], axis=0) for r in results])
-
-
 def compare_suite(methods: dict[str, list[dict]], reps: int = 2000, normalisation: str = "own") -> dict:
     """Aggregates per method over the tasks all inputs share and all methods normalise;
     per-task mean scores; pairwise task wins; with two or more runs in every method, each
@@ -147,14 +142,15 @@ def compare_suite(methods: dict[str, list[dict]], reps: int = 2000, normalisatio
     common = [t for t in results[0]["envs"] if all(t in r["envs"] for r in results)]
     if not common:
         raise UsageError(f"suite {results[0]['suite']}: the inputs share no environment")
-    matrices = {m: np.concatenate([_scores(r, common, normalisation) for r in rs], axis=0) for m, rs in methods.items()}
+    per_input = {m: [_scores(r, common, normalisation) for r in rs] for m, rs in methods.items()}  # [seeds, tasks]
+    matrices = {m: np.concatenate(mats, axis=0) for m, mats in per_input.items()}
     keep = np.ones(len(common), bool)
     for mat in matrices.values():
         keep &= ~np.any(np.isnan(mat), axis=0)
     tasks = [t for t, k in zip(common, keep) if k]
     if not tasks:
         raise UsageError(f"suite {results[0]['suite']}: no shared environment can be normalised for every method")
-    out = {"suite": results[0]["suite"], "normalisation": normalisation,
+    out = {"suite": results[0]["suite"],
            "normalizer": "optimal" if normalisation == "optimal" else results[0].get("normalizer"), "tasks": tasks,
            "dropped_tasks": [t for t, k in zip(common, keep) if not k], "methods": {}, "wins": {}}
     for m, mat in matrices.items():
@@ -178,7 +174,8 @@ def compare_suite(methods: dict[str, list[dict]], reps: int = 2000, normalisatio
             out["wins"][f"{a} vs {b}"] = {"wins": int(np.sum(pa > pb + TIE)),
                                           "ties": int(np.sum(np.abs(pa - pb) <= TIE)), "of": len(tasks)}
     if all(len(rs) >= 2 for rs in methods.values()):
-        rows = {m: _run_rows(rs, common, keep, normalisation) for m, rs in methods.items()}
+        # [runs, tasks]: each input (one run) with its agent seeds averaged per task.
+        rows = {m: np.stack([np.nanmean(x[:, keep], axis=0) for x in mats]) for m, mats in per_input.items()}
         if len(names) == 2:
             out["between_runs"] = {"arms": names, **run_stats.compare(rows[names[0]], rows[names[1]])}
             out["run_level"] = dict(zip(names, (out["between_runs"]["a"], out["between_runs"]["b"])))
