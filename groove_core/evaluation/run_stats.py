@@ -8,6 +8,7 @@ run's evaluation, not between meta-training seeds. Between arms, whole runs are 
 
     common_tasks(arms, tasks)      drop a task for every arm when any arm cannot score it
     run_bootstrap(m)               each aggregate of a runs × tasks matrix, CI over runs
+    mean_ci(x), mean_difference_ci(x, y)   intervals of per-run means, runs resampled
     compare(a, b)                  arm intervals, the difference's interval, the exact
                                    permutation test and Welch's t over per-run aggregates
     paired_permutation_p(d)        the exact sign-flip test over per-seed differences
@@ -115,6 +116,21 @@ def run_bootstrap(m: np.ndarray, reps: int = 5000, seed: int = 0, ci: float = 0.
         out[name + "_ci"] = _bootstrap(m, fn=fn, reps=reps, seed=seed, ci=ci) if m.shape[0] > 1 else None
         out[name + "_per_run"] = per_run(m, name).tolist()
     return out
+
+
+def mean_ci(x, reps: int = 5000, seed: int = 0, ci: float = 0.95) -> list[float] | None:
+    """Percentile interval of the mean of per-run scores ``x``, resampling runs; None for one run."""
+    x = np.asarray(x, np.float64)
+    return _bootstrap(x, fn=np.mean, reps=reps, seed=seed, ci=ci) if x.size > 1 else None
+
+
+def mean_difference_ci(x, y, reps: int = 5000, seed: int = 0, ci: float = 0.95) -> list[float] | None:
+    """Percentile interval of mean(x) − mean(y) over per-run scores, each arm's runs resampled on
+    their own; None when an arm has one run."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.size < 2 or y.size < 2:
+        return None
+    return _bootstrap(x, y, fn=lambda a, b: np.mean(a) - np.mean(b), reps=reps, seed=seed, ci=ci)
 
 
 def permutation_p(x: np.ndarray, y: np.ndarray, alternative: str = "greater", seed: int = 0) -> dict:

@@ -17,6 +17,7 @@ import re
 import sys
 
 from services.cli import baseline as cli_baseline
+from services.cli import campaign as cli_campaign
 from services.cli import compare as cli_compare
 from services.cli import config as cli_config
 from services.cli import levels as cli_levels
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_metatest.add_parser(sub)
     cli_metatest.add_export_parser(sub)
     cli_compare.add_parser(sub)
+    cli_campaign.add_parser(sub)
     cli_sync.add_parser(sub)
     cli_config.add_parser(sub)
     cli_ui.add_parser(sub)

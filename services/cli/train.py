@@ -66,6 +66,8 @@ def add_parser(sub) -> None:
                    help="an MLflow tag on the run, e.g. --tag arm=groove; repeatable")
     p.add_argument("--description", default=None, metavar="TEXT",
                    help="the run's description (the MLflow run page's note)")
+    p.add_argument("--parent-run-id", default=None, metavar="ID",
+                   help="make the run a child of this MLflow run (a campaign's parent run)")
     p.set_defaults(run=run)
 
 
@@ -172,6 +174,8 @@ def run(args) -> int:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     plan = _plan(args)  # UsageError (2) or a missing checkpoint (1): nothing started yet
     plan.tags = run_tags(args.tags, args.run_name, args.description)
+    if args.parent_run_id:
+        plan.tags["mlflow.parentRunId"] = args.parent_run_id
     job = plan.job
     from services import tracking
     from services.config import job as config

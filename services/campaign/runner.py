@@ -1,0 +1,190 @@
+"""`groove campaign run`: every (arm, seed) of a registered plan trained and scored as Ray Jobs.
+
+Each pass looks at every run's last job, books what ended, and submits what is next while
+the cluster has ``groove_run`` units free: scoring of trained runs first (the primary data
+as early as possible), then training, seed by seed with the arms interleaved. A run's state
+is its files (`layout`): nothing lives only in this process, so it can be killed at any
+time, and a rerun picks up where the jobs are:
+
+- a run with ``trained.json`` and every score file is done, and skipped;
+- a job still running (the cluster outlived the driver) is waited for, not resubmitted;
+- a run whose job is gone or stopped resumes from its checkpoints (`groove train --resume`,
+  which meta-tests again any validation the interruption lost), and that is not a failure;
+- a job that failed counts against ``rules.retries`` and is resumed; past them the run is
+  reported as failed and the campaign goes on without it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shlex
+import shutil
+import time
+from pathlib import Path
+
+from services.campaign import layout, provenance
+from services.campaign.jobs import ACTIVE
+from services.campaign.layout import CHECKPOINTS, Campaign
+from services.campaign.plan import Plan
+from services.runtime import paths
+
+
+def _has_checkpoint(d: Path) -> bool:
+    return d.is_dir() and any(p.name.isdigit() for p in d.iterdir())
+
+
+class Runner:
+    def __init__(self, campaign: Campaign, plan: Plan, jobs, code: Path, say=print):
+        self.c, self.plan, self.jobs, self.code, self.say = campaign, plan, jobs, code, say
+        self.record = campaign.record
+        self.commit = self.record["commit"]
+        self.home = paths.groove_home()  # the jobs' too: checkpoints, the A2C cache, the compile cache
+
+    # -- what each run needs --------------------------------------------------------------------
+
+    @property
+    def runs(self) -> list[tuple[str, int]]:
+        """The plan's runs, then the external η (``(arm, index)``: trained elsewhere, only scored)."""
+        return self.plan.runs + self.plan.external_runs
+
+    def missing_scores(self, arm: str, seed: int) -> list[tuple[str, str]]:
+        needed = ([(s, self.plan.checkpoint) for s in self.plan.sets] if arm in self.plan.external
+                  else self.plan.scores_needed)
+        return [(s, w) for s, w in needed if not self.c.score_file(arm, seed, s, w).exists()]
+
+    def state(self, arm: str, seed: int) -> str:
+        """done | training | scoring | failed | queued."""
+        attempts = self.c.attempts(arm, seed)
+        if attempts and "ended" not in attempts[-1]:
+            return "scoring" if attempts[-1]["kind"] == "score" else "training"
+        if self.failures(attempts) > self.plan.rules.retries:
+            return "failed"
+        if self.c.trained(arm, seed) is not None and not self.missing_scores(arm, seed):
+            return "done"
+        return "queued"
+
+    @staticmethod
+    def failures(attempts: list[dict]) -> int:
+        return sum(1 for a in attempts if a.get("status") == "FAILED")
+
+    # -- one pass -------------------------------------------------------------------------------
+
+    def poll(self) -> None:
+        """Book every job that ended since the last look."""
+        for arm, seed in self.runs:
+            attempts = self.c.attempts(arm, seed)
+            if not attempts or "ended" in attempts[-1]:
+                continue
+            job = attempts[-1]["job"]
+            status, message = self.jobs.status(job)
+            if status in ACTIVE:
+                continue
+            self.c.end_attempt(arm, seed, job, status, message)
+            name = layout.run_name(arm, seed)
+            kind = attempts[-1]["kind"]
+            if status == "SUCCEEDED" and kind == "score":
+                provenance.stamp_scores(self.c, self.plan, arm, seed, self.commit)
+                self.say(f"campaign {self.c.name}: {name} scored")
+            elif status == "SUCCEEDED":
+                provenance.write_trained(self.c, self.plan, arm, seed, self.commit)
+                self.say(f"campaign {self.c.name}: {name} trained")
+            else:
+                tail = " ".join(self.jobs.logs(job).strip().splitlines()[-1:])[:200]
+                self.say(f"campaign {self.c.name}: {name} {kind} job {job} {status}"
+                         f"{': ' + message if message else ''}{' (last line: ' + tail + ')' if tail else ''}")
+
+    def submit_next(self, free: int) -> int:
+        """Submit up to ``free`` jobs; how many were submitted."""
+        submitted = 0
+        states = {r: self.state(*r) for r in self.runs}
+        scoring = [r for r in self.runs if states[r] == "queued" and self.c.trained(*r) is not None]
+        training = [r for r in self.runs if states[r] == "queued" and self.c.trained(*r) is None]
+        for arm, seed in scoring + training:
+            if submitted >= free:
+                break
+            if self.c.trained(arm, seed) is not None:
+                self._submit_score(arm, seed)
+            else:
+                self._submit_train(arm, seed)
+            submitted += 1
+        return submitted
+
+    def in_flight(self) -> int:
+        return sum(1 for r in self.runs if self.state(*r) in ("training", "scoring"))
+
+    def finished(self) -> bool:
+        return all(self.state(*r) in ("done", "failed") for r in self.runs)
+
+    # -- submissions ----------------------------------------------------------------------------
+
+    def _job_id(self, arm: str, seed: int, kind: str) -> str:
+        n = len(self.c.attempts(arm, seed)) + 1
+        salt = hashlib.sha256(f"{self.record['plan_sha256']}".encode()).hexdigest()[:6]
+        return f"groove-{self.c.name}-{layout.run_name(arm, seed)}-{kind}{n}-{salt}"
+
+    def _env(self) -> dict[str, str]:
+        return {"GROOVE_HOME": str(self.home), "GROOVE_GIT_COMMIT": self.commit,
+                "JAX_COMPILATION_CACHE_DIR": str(self.home / "jax_cache"),
+                "MLFLOW_DISABLE_TELEMETRY": "true", "PYTHONUNBUFFERED": "1"}
+
+    def _submit_train(self, arm: str, seed: int) -> None:
+        ckpt = self.c.checkpoint_dir(arm, seed)
+        cli = ["python", "-m", "services.cli", "train", "--tracking-uri", self.c.tracking_uri]
+        if _has_checkpoint(ckpt):
+            kind, argv = "resume", [*cli, "--resume", str(ckpt)]
+        else:
+            kind = "train"
+            if ckpt.exists():
+                shutil.rmtree(ckpt)  # a run that died before its first checkpoint starts over
+            argv = [*cli, "--preset", self.plan.preset, "--checkpoint-dir", str(ckpt),
+                    "--experiment", self.record["experiment"], "--run-name", layout.run_name(arm, seed),
+                    "--parent-run-id", self.record["parent_run_id"], "--tag", f"campaign={self.c.name}",
+                    "--tag", f"arm={arm}", "--tag", f"seed={seed}", "--description",
+                    f"campaign {self.c.name}: arm {arm}, seed {seed}", "-o", f"seed={seed}", "-o", "registry_model=",
+                    *[x for o in self.plan.arm_overrides(arm) for x in ("-o", o)]]
+        job = self._job_id(arm, seed, kind)
+        self.jobs.submit(job, shlex.join(argv), self.code, self._env(), slot=True)
+        self.c.add_attempt(arm, seed, {"job": job, "kind": kind})
+        self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} {'resumed' if kind == 'resume' else 'submitted'}"
+                 f" (job {job})")
+
+    def _submit_score(self, arm: str, seed: int) -> None:
+        d, ckpt = self.c.run_dir(arm, seed), self.c.checkpoint_dir(arm, seed)
+        steps = []
+        for which in dict.fromkeys(w for _, w in self.missing_scores(arm, seed)):
+            eta = d / f"eta_{which}.groove"
+            if not eta.exists():
+                steps.append(["python", "-m", "services.cli", "export-eta", "--checkpoint", str(ckpt), "--which",
+                              CHECKPOINTS[which], "--out", str(eta)])
+        for set_name, which in self.missing_scores(arm, seed):
+            s = self.plan.sets[set_name]
+            steps.append(["python", "-m", "services.cli", "metatest", "--eta", str(d / f"eta_{which}.groove"),
+                          "--method", arm, "--no-mlflow", "--json", str(self.c.score_file(arm, seed, set_name, which)),
+                          *s.metatest_args()])
+        job = self._job_id(arm, seed, "score")
+        self.jobs.submit(job, " && ".join(shlex.join(s) for s in steps), self.code, self._env(), slot=True)
+        self.c.add_attempt(arm, seed, {"job": job, "kind": "score"})
+        self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} scoring (job {job})")
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def run(self, units: int, stop, poll_s: float = 5.0) -> bool:
+        """Until every run is done or failed, or ``stop`` is set; whether it finished."""
+        while not stop.is_set():
+            self.poll()
+            if self.finished():
+                return True
+            self.submit_next(max(0, units - self.in_flight()))
+            stop.wait(poll_s)
+        return False
+
+    def stop_active(self, wait_s: float = 150.0) -> None:
+        """`ray job stop` every job in flight (a run writes a checkpoint first) and book them."""
+        active = [(a, s, self.c.attempts(a, s)[-1]["job"]) for a, s in self.runs
+                  if self.state(a, s) in ("training", "scoring")]
+        for _, _, job in active:
+            self.jobs.stop(job)
+        deadline = time.monotonic() + wait_s
+        while active and time.monotonic() < deadline and any(self.jobs.status(j)[0] in ACTIVE for *_, j in active):
+            time.sleep(1.0)
+        self.poll()
