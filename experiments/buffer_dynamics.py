@@ -4,7 +4,7 @@
         --campaign groove_cap160=/work/campaign/fidelity --seeds 3-5 --from-step 400 \
         --out docs/results/groove_vs_lpg/fidelity/buffer_dynamics.json
 
-Each campaign directory is experiments/confirmation.py's (``mlflow.db`` beside ``runs/``;
+Each campaign directory is laid out as a campaign's (``mlflow.db`` beside ``runs/``;
 each ``runs/<arm>-<seed>/trained.json`` names its MLflow run). The MLflow stores are not
 committed, so this reads them where the campaign ran and writes what it found to ``--out``.
 Per run and series: the mean over the logged steps from ``--from-step`` on (the buffer at
@@ -26,7 +26,12 @@ import pathlib
 
 import numpy as np
 
-from confirmation import parse_seeds
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``3-5`` -> (3, 4, 5); ``4`` -> (4,)."""
+    lo, _, hi = text.partition("-")
+    return tuple(range(int(lo), int(hi or lo) + 1))
+
 
 SERIES = ("buffer/size", "buffer/mean_score", "buffer/replay_effective_levels", "buffer/replay_fraction",
           "lifetime/regret", "lifetime/score", "lifetime/a2c_normalized_return", "validation/gridworld_iqm")

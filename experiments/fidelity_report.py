@@ -32,7 +32,7 @@ import numpy as np
 
 from groove_core.evaluation import run_stats
 
-from confirmation_report import task_vector
+from services.campaign.report import task_vector
 
 SETS = ("mazes64", "mazes16", "heldout")
 NORM = "optimal"

@@ -5,7 +5,7 @@
     python experiments/same_training.py --eta-files A.groove B.groove ...
 
 Each tree trains ``--steps`` meta-steps of ``--preset`` at one seed with its own code
-(`confirmation.tree_cli`: ``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
+(`tree_cli`: ``python -m services.cli`` with the tree first on the path, in a fresh home, MLflow store and
 checkpoint directory), exports its last η, and the η of every tree are compared leaf by leaf
 (this checkout's reader loads the η files: the format is stable across the trees compared).
 One JSON line per tree, then one line with the largest absolute difference of each leaf
@@ -28,13 +28,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from confirmation import tree_cli
+
+def tree_cli(tree: Path, argv: list[str], log: Path, home: Path) -> int:
+    """``groove ARGV`` as the tree's own code runs it (its directory first on the path)."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "GROOVE_HOME": str(home)}
+    with open(log, "a") as f:
+        return subprocess.call([sys.executable, "-m", "services.cli", *argv], cwd=tree, env=env, stdout=f,
+                               stderr=subprocess.STDOUT)
 
 
 def train(tree: Path, work: Path, preset: str, steps: int, seed: int, overrides: list[str]) -> Path:

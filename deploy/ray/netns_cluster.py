@@ -15,7 +15,7 @@ devices and a relay between them), so that ``slow`` can delay it on a kernel wit
 Roles, in address order:
 
     head     ray start --head, no GPUs, token auth, dashboard and job API on its own address
-    w1, w2   ray start --address HEAD:6379 --num-gpus 8, each with its own --temp-dir
+    w1, w2   ray start --address HEAD:6379 --num-gpus 8 --resources '{"groove_run": 1}', each with its own --temp-dir
     mlflow   (with --tracking) PostgreSQL, and an MLflow tracking server on it that serves
              the artifacts, as deploy/mlflow configures them (no Ray node)
     client   no Ray node: ray job submit / ray job logs / ray status from here
@@ -259,7 +259,9 @@ class NetnsCluster:
         line (its console: ``root/<host>-supervisor.log``; the node's output: ``root/<host>-node.log``)."""
         node = [str(BIN / "ray"), "start", "--block", f"--address={self.head_address}",
                 f"--node-ip-address={self.address(host)}", f"--num-gpus={self.gpus}", f"--num-cpus={self.cpus}",
-                f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats"]
+                f"--temp-dir={self.root / f'ray-{host}'}", "--disable-usage-stats",
+                # each worker may host one campaign run's driver (`groove campaign run --address`)
+                '--resources={"groove_run": 1}']
         if supervised:
             node = [sys.executable, str(Path(__file__).with_name("supervise.py")), "--log",
                     str(self.root / f"{host}-node.log"), "--backoff", "2", "--", *node]

@@ -119,8 +119,11 @@ class Jobs:
     """Ray's job server, by its HTTP address (a cluster's dashboard, e.g. http://head:8265)."""
 
     def __init__(self, url: str, token: str | None = None):
+        import logging
+
         from ray.job_submission import JobSubmissionClient
 
+        logging.getLogger("ray").setLevel(logging.WARNING)  # its packaging INFO lines, one per submission
         token = token or os.environ.get("RAY_AUTH_TOKEN") or _token_file()
         headers = {"Authorization": f"Bearer {token}"} if token else None
         self.url = url

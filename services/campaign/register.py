@@ -59,7 +59,6 @@ def spread_of(plan, directory_of) -> tuple[float, str]:
 def register(plan_path: str, directory: str | None, tracking_uri: str | None, say=print) -> Campaign:
     plan = plan_mod.load(plan_path)  # UsageError (exit 2) before anything else
     repo = repo_root()
-    commit = clean_commit(repo)
     digest = plan_mod.sha256(Path(plan_path))
     try:
         existing = Campaign.find(plan.name, directory)
@@ -72,6 +71,7 @@ def register(plan_path: str, directory: str | None, tracking_uri: str | None, sa
         raise UsageError(f"campaign {plan.name!r} is registered with another plan (sha256 "
                          f"{existing.record.get('plan_sha256', '?')[:12]}, this one {digest[:12]}): a registered plan is "
                          "frozen; a new plan is a new campaign (give it a new 'campaign' name)")
+    commit = clean_commit(repo)
     for arm, files in plan.external.items():
         for f in files:
             if not (repo / f).is_file():

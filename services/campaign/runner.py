@@ -17,6 +17,7 @@ time, and a rerun picks up where the jobs are:
 from __future__ import annotations
 
 import hashlib
+import os
 import shlex
 import shutil
 import time
@@ -97,9 +98,12 @@ class Runner:
         """Submit up to ``free`` jobs; how many were submitted."""
         submitted = 0
         states = {r: self.state(*r) for r in self.runs}
-        scoring = [r for r in self.runs if states[r] == "queued" and self.c.trained(*r) is not None]
-        training = [r for r in self.runs if states[r] == "queued" and self.c.trained(*r) is None]
-        for arm, seed in scoring + training:
+        queued = [r for r in self.runs if states[r] == "queued"]
+        trained = [r for r in queued if self.c.trained(*r) is not None]
+        # the plan's runs scored first, then trained, and only then the external η scored
+        order = ([r for r in trained if r[0] in self.plan.arms] + [r for r in queued if r not in trained]
+                 + [r for r in trained if r[0] in self.plan.external])
+        for arm, seed in order:
             if submitted >= free:
                 break
             if self.c.trained(arm, seed) is not None:
@@ -124,7 +128,8 @@ class Runner:
 
     def _env(self) -> dict[str, str]:
         return {"GROOVE_HOME": str(self.home), "GROOVE_GIT_COMMIT": self.commit,
-                "JAX_COMPILATION_CACHE_DIR": str(self.home / "jax_cache"),
+                # one compile cache for every run of the campaign (each compiles the same functions)
+                "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(self.home / "jax_cache"),
                 "MLFLOW_DISABLE_TELEMETRY": "true", "PYTHONUNBUFFERED": "1"}
 
     def _submit_train(self, arm: str, seed: int) -> None:
