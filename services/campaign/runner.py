@@ -1,8 +1,9 @@
 """`groove campaign run`: every (arm, seed) of a registered plan trained and scored as Ray Jobs.
 
-Each pass looks at every run's last job, books what ended, and submits what is next while
-the cluster has ``groove_run`` units free: scoring of trained runs first (the primary data
-as early as possible), then training, seed by seed with the arms interleaved. A run's state
+Each pass looks at every run's last job, books what ended, and submits what is next: as many
+training jobs as the cluster has ``groove_run`` units, seed by seed with the arms interleaved,
+and beside them as many scoring jobs (the primary data as early as possible; external η once
+every run of the plan is trained). A run's state
 is its files (`layout`): nothing lives only in this process, so it can be killed at any
 time, and a rerun picks up where the jobs are:
 
@@ -94,27 +95,28 @@ class Runner:
                 self.say(f"campaign {self.c.name}: {name} {kind} job {job} {status}"
                          f"{': ' + message if message else ''}{' (last line: ' + tail + ')' if tail else ''}")
 
-    def submit_next(self, free: int) -> int:
-        """Submit up to ``free`` jobs; how many were submitted."""
-        submitted = 0
+    def submit_next(self, units: int) -> int:
+        """Submit what fits: up to ``units`` training jobs and ``units`` scoring jobs in flight
+        (a scoring job's driver only hands out Ray tasks, so it runs beside a training run
+        instead of waiting for its unit); how many were submitted."""
         states = {r: self.state(*r) for r in self.runs}
         queued = [r for r in self.runs if states[r] == "queued"]
         trained = [r for r in queued if self.c.trained(*r) is not None]
-        # the plan's runs scored first, then trained, and only then the external η scored
-        order = ([r for r in trained if r[0] in self.plan.arms] + [r for r in queued if r not in trained]
-                 + [r for r in trained if r[0] in self.plan.external])
-        for arm, seed in order:
-            if submitted >= free:
-                break
-            if self.c.trained(arm, seed) is not None:
-                self._submit_score(arm, seed)
-            else:
-                self._submit_train(arm, seed)
+        # the plan's runs scored first, and the external η only after every run is trained
+        scoring = [r for r in trained if r[0] in self.plan.arms] + [r for r in trained if r[0] in self.plan.external]
+        training = [r for r in queued if r not in trained]
+        free_train = units - sum(1 for s in states.values() if s == "training")
+        free_score = units - sum(1 for s in states.values() if s == "scoring")
+        if training:  # external η wait: the campaign's own runs come first
+            scoring = [r for r in scoring if r[0] in self.plan.arms]
+        submitted = 0
+        for arm, seed in scoring[:max(0, free_score)]:
+            self._submit_score(arm, seed)
+            submitted += 1
+        for arm, seed in training[:max(0, free_train)]:
+            self._submit_train(arm, seed)
             submitted += 1
         return submitted
-
-    def in_flight(self) -> int:
-        return sum(1 for r in self.runs if self.state(*r) in ("training", "scoring"))
 
     def finished(self) -> bool:
         return all(self.state(*r) in ("done", "failed") for r in self.runs)
@@ -167,7 +169,7 @@ class Runner:
                           "--method", arm, "--no-mlflow", "--json", str(self.c.score_file(arm, seed, set_name, which)),
                           *s.metatest_args()])
         job = self._job_id(arm, seed, "score")
-        self.jobs.submit(job, " && ".join(shlex.join(s) for s in steps), self.code, self._env(), slot=True)
+        self.jobs.submit(job, " && ".join(shlex.join(s) for s in steps), self.code, self._env(), slot=False)
         self.c.add_attempt(arm, seed, {"job": job, "kind": "score"})
         self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} scoring (job {job})")
 
@@ -179,7 +181,7 @@ class Runner:
             self.poll()
             if self.finished():
                 return True
-            self.submit_next(max(0, units - self.in_flight()))
+            self.submit_next(units)
             stop.wait(poll_s)
         return False
 

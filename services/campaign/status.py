@@ -1,7 +1,8 @@
 """`groove campaign status`: every run's state and an ETA, from the campaign's files.
 
 A run's state is what its files say (`runner.Runner.state`); a job booked as in flight is
-checked against the campaign's local head when it is up. The ETA is the mean time a run
+shown with what the campaign's local head says of it, when that is up. Status writes nothing:
+`groove campaign run` books what ends. The ETA is the mean time a run
 took to train and score so far, times the runs still to go, spread over the runs at once,
 less what the runs in flight have done already (their latest logged meta-step).
 """
@@ -34,9 +35,7 @@ def status_lines(campaign, plan) -> list[str]:
     live = False
     if head and jobs_mod._pid_alive(head.get("pid")) and jobs_mod._answers(head["url"]):
         jobs, live = jobs_mod.LocalHead(head).client(), True
-    runner = Runner(campaign, plan, jobs, code=None, say=lambda m: None)
-    if live:
-        runner.poll()
+    runner = Runner(campaign, plan, jobs, code=None, say=lambda m: None)  # read-only: `run` books what ends
     states = {r: runner.state(*r) for r in runner.runs}
     lines = [f"campaign {plan.name} (commit {campaign.record['commit'][:10]}, plan {campaign.record['plan_sha256'][:12]})"
              + ("" if live or not any(s in ("training", "scoring") for s in states.values())
@@ -46,7 +45,8 @@ def status_lines(campaign, plan) -> list[str]:
         extra = ""
         if attempts:
             last = attempts[-1]
-            extra = f"  job {last['job']} ({last['kind']}{', ' + last['status'] if 'status' in last else ''})"
+            now = last.get("status") or (jobs.status(last["job"])[0] if live else "booked as in flight")
+            extra = f"  job {last['job']} ({last['kind']}, {now})"
         resumed = sum(a["kind"] == "resume" for a in attempts)
         lines.append(f"  {layout.run_name(arm, seed):<24} {s:<9}{f' resumed {resumed}x' if resumed else ''}{extra}")
     counts = Counter(states.values())
@@ -74,4 +74,4 @@ def eta(campaign, runner, states) -> str:
         done_share += min(0.95, (time.time() - started) / per_run)
     remaining_s = max(0.0, (left - done_share) * per_run)
     finish = time.strftime("%Y-%m-%d %H:%M", time.localtime(time.time() + remaining_s))
-    return f"ETA: {finish} ({remaining_s / 3600:.1f} h: {left} runs to go at {per_run / 60:.0f} min a run, one at a time)"
+    return f"ETA: {finish} ({remaining_s / 3600:.1f} h: {left} runs to go at {per_run / 60:.0f} min a run, as many at once as ran so far)"
