@@ -123,7 +123,9 @@ class Jobs:
 
         from ray.job_submission import JobSubmissionClient
 
-        logging.getLogger("ray").setLevel(logging.WARNING)  # its packaging INFO lines, one per submission
+        for name in list(logging.root.manager.loggerDict):  # Ray's packaging INFO lines, several per submission
+            if name.startswith("ray"):
+                logging.getLogger(name).setLevel(logging.WARNING)
         token = token or os.environ.get("RAY_AUTH_TOKEN") or _token_file()
         headers = {"Authorization": f"Bearer {token}"} if token else None
         self.url = url

@@ -84,8 +84,11 @@ class Runner:
             self.c.end_attempt(arm, seed, job, status, message)
             name = layout.run_name(arm, seed)
             kind = attempts[-1]["kind"]
-            if status == "SUCCEEDED" and kind == "score":
+            if kind == "score":
+                # each score file is whole (written atomically) or absent: stamp what is there,
+                # however the job ended; what is missing is scored by the next job
                 provenance.stamp_scores(self.c, self.plan, arm, seed, self.commit)
+            if status == "SUCCEEDED" and kind == "score":
                 self.say(f"campaign {self.c.name}: {name} scored")
             elif status == "SUCCEEDED":
                 provenance.write_trained(self.c, self.plan, arm, seed, self.commit)
@@ -134,8 +137,30 @@ class Runner:
                 "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(self.home / "jax_cache"),
                 "MLFLOW_DISABLE_TELEMETRY": "true", "PYTHONUNBUFFERED": "1"}
 
+    def _finished_unbooked(self, arm: str, seed: int) -> bool:
+        """A run whose last checkpoint is its final step and whose MLflow run finished: its job
+        ended while no campaign driver was there to book it. Booked now, without a job."""
+        from services import checkpoints
+
+        ckpt = self.c.checkpoint_dir(arm, seed)
+        try:
+            meta = checkpoints.Checkpointer(ckpt).latest_meta()
+            last = max(checkpoints.Checkpointer(ckpt).steps())
+        except Exception:
+            return False
+        if last < meta["config"]["max_steps"]:
+            return False
+        record = provenance.write_trained(self.c, self.plan, arm, seed, self.commit)
+        if record["status"] != "FINISHED":
+            (self.c.run_dir(arm, seed) / "trained.json").unlink()
+            return False
+        self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} had finished training; booked")
+        return True
+
     def _submit_train(self, arm: str, seed: int) -> None:
         ckpt = self.c.checkpoint_dir(arm, seed)
+        if _has_checkpoint(ckpt) and self._finished_unbooked(arm, seed):
+            return
         cli = ["python", "-m", "services.cli", "train", "--tracking-uri", self.c.tracking_uri]
         if _has_checkpoint(ckpt):
             kind, argv = "resume", [*cli, "--resume", str(ckpt)]

@@ -33,6 +33,7 @@ from services.config.job import TrainJobConfig
 from services.runtime import disk
 from services.tracking.raw_series import RawSeries
 from services.training.engine import LocalEngine
+from services.training.stall import StallWatch
 
 
 @dataclass
@@ -127,6 +128,7 @@ class Coordinator:
         raw = RawSeries(self.artifact_dir / "series", engine.step_count)
         first = True
         failure = None
+        watch = self._stall_watch()
         try:
             while engine.step_count < job.max_steps and not stop.is_set():
                 t0 = time.perf_counter()
@@ -138,6 +140,8 @@ class Coordinator:
                     # A process's first step compiles: its time is its own series, not a rate.
                     self.tracker.log_metrics({"throughput/first_step_s": dt}, step)
                 window.add(metrics, 0.0 if first else dt)
+                if watch is not None:
+                    watch.step_done(step, dt, first)
                 first = False
                 if self.tracker is not None and (step % job.log_every == 0 or step == job.max_steps):
                     self.tracker.log_metrics(window.flush(), step)
@@ -152,6 +156,8 @@ class Coordinator:
             failure = e
             raise
         finally:
+            if watch is not None:
+                watch.stop()
             # However the loop ends (done, stopped, or an error after a good step), the
             # last complete state is on disk.
             if self.tracker is not None and window.steps:
@@ -170,6 +176,15 @@ class Coordinator:
                 self.metatest.collect(wait=True)  # the run's last meta-test points
                 self.checkpointer.apply_retention()
         return engine.step_count < job.max_steps
+
+
+    def _stall_watch(self) -> StallWatch | None:
+        """A watch that says what a stalled step waits for (engines whose step waits on actors)."""
+        describe = getattr(self.engine, "describe_wait", None)
+        if describe is None:
+            return None
+        record = (lambda m, step: self.tracker.log_metrics(m, step)) if self.tracker is not None else None  # noqa: E731
+        return StallWatch(describe, lambda line: print(line, flush=True), record).start()
 
 
 class _Window:

@@ -86,7 +86,10 @@ class Workers:
         self._nodes_seen: frozenset = frozenset()  # the alive nodes at the last `rejoin` look
         self.log = FaultLog()
         self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, its node id or the ref of the answer)
+        self.waiting: tuple[str, object] | None = None  # the call the driver blocks on now: (what, its actor)
+        self.asked: dict[str, dict] = {}  # "learner i" -> the resources its current actor asked for
         self.learners = [self._learner(i, None, None) for i in range(num_learners)]
+        self.asked.update({f"learner {i}": dict(self.needs) for i in range(num_learners)})
         self.buffer = new_buffer(None)
         ray.get(self.buffer.ready.remote())
         self._replace_until_ready(range(num_learners))
@@ -235,10 +238,12 @@ class Workers:
         """`answers` for calls on the learners of the indices ``learners``, in order."""
         got = {}
         for i, ref in zip(learners, refs):
+            self.waiting = (f"learner {i}", self.learners[i])
             try:
                 got[i] = ray.get(ref)
             except lost_errors():
                 self.log.dead.add(i)
+        self.waiting = None
         return got
 
     def dead_rows(self) -> tuple[list[int], np.ndarray]:
@@ -258,6 +263,7 @@ class Workers:
         pending, self.pending = self.pending, []
         buffer_died = False
         for who, ref in pending:
+            self.waiting = ("the buffer", self.buffer) if who < 0 else (f"learner {who}", self.learners[who])
             try:
                 ray.get(ref)
             except lost_errors():
@@ -265,16 +271,20 @@ class Workers:
                     buffer_died = True
                 else:
                     self.log.dead.add(who)
+        self.waiting = None
         if buffer_died:
             self.restore_buffer()
 
     def call_buffer(self, method: str, *args):
         """A call on the buffer actor; if it has died, recreate it and call again."""
         while True:
+            self.waiting = (f"the buffer's {method}", self.buffer)
             try:
                 return ray.get(getattr(self.buffer, method).remote(*args))
             except lost_errors():
                 self.restore_buffer()
+            finally:
+                self.waiting = None
 
     def curriculum(self, key, antagonist_key, ended_refs, dead, lost_rows) -> dict:
         """The buffer's one call of a step: the curriculum phase on the `Ended` objects
@@ -288,11 +298,14 @@ class Workers:
             restarts, report = self.buffer.curriculum_step.options(num_returns=2).remote(
                 key, antagonist_key, lost_rows, *ended_refs
             )
+            self.waiting = ("the buffer's curriculum step (its scorers' antagonist returns)", self.buffer)
             try:
                 report = ray.get(report)
                 break
             except lost_errors():
                 self.restore_buffer()
+            finally:
+                self.waiting = None
         self.restarts = restarts
         self.next_id = max(self.next_id, report["next_id"])
         self.replace(dead, restarts)
@@ -317,10 +330,11 @@ class Workers:
         for i in dead:
             kill(self.learners[i])  # first, so that what they held may be free when counted
         cpus = placement.replacement_share(len(dead), self.cpu_share)
-        room = placement.device_room(self.needs)
+        room = placement.device_room({**self.needs, "CPU": cpus})  # the whole request, at the share it asks
         for n, i in enumerate(dead):
             device = room is None or n < room
             self.learners[i] = self._learner(i, cpus, None, device)
+            self.asked[f"learner {i}"] = {**self.needs, "CPU": cpus} if device else {"CPU": cpus}
             self.log.learners_replaced += 1
             self.log.dead.discard(i)
             self.on_hold.discard(i)
@@ -440,6 +454,27 @@ class Workers:
         k = np.asarray(jax.random.fold_in(self.key, 0x0B0F0000 + self.log.buffer_restores))
         ray.get(self.buffer.restore.remote(self.saved, live_ids, levels, self.next_id, k))
         self.buffer_stats = ray.get(self.buffer.stats.remote())
+
+    # -- what the driver waits for ---------------------------------------------------------
+
+    def describe_wait(self) -> str:
+        """What the driver is blocked on now, in words (`services.training.stall`): the call,
+        its actor's node, and for an actor Ray has not created what it asks for against what
+        each live node has free."""
+        waiting = self.waiting
+        if waiting is None:
+            return "no actor call (the coordinator's own work)"
+        what, actor = waiting
+        state = placement.actor_state(actor)
+        if state is None:
+            return what
+        if state.get("state") in ("PENDING_CREATION", "DEPENDENCIES_UNREADY"):
+            free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
+            asks = self.asked.get(what, {})
+            return (f"{what}, not created yet: it asks {placement.spell(asks) if asks else 'resources no node has'}; "
+                    f"free: {free or 'no live node'}")
+        node = state.get("node_id")
+        return f"{what} on node {node[:8]} ({state.get('state', '?').lower()})" if node else what
 
     # -- counts ---------------------------------------------------------------------------
 

@@ -106,8 +106,36 @@ def room(free: dict[str, float], needs: dict[str, float]) -> int:
     return min((units(free.get(k, 0.0)) // units(v) for k, v in needs.items() if units(v) > 0), default=0)
 
 
-def device_room(needs: dict[str, float]) -> int | None:
-    """How many actors the cluster's free devices (the non-CPU part of ``needs``) hold now,
-    node by node; None when ``needs`` asks for no device (CPU shares shrink to fit instead)."""
-    devices = {k: v for k, v in needs.items() if k != "CPU" and units(v) > 0}
-    return sum(room(f, devices) for f in free_by_node().values()) if devices else None
+def device_room(needs: dict[str, float], free: dict[str, dict[str, float]] | None = None) -> int | None:
+    """How many actors that each ask all of ``needs`` (CPU, GPU, memory, custom resources)
+    the live nodes hold now, node by node; None when ``needs`` asks for no device (CPU shares
+    shrink to fit instead). The whole request counts: a node with free GPUs and no free CPU
+    holds none (a replacement placed there would wait for a CPU, and the run with it)."""
+    if not any(k != "CPU" and units(v) > 0 for k, v in needs.items()):
+        return None
+    return sum(room(f, needs) for f in (free_by_node() if free is None else free).values())
+
+
+def actor_state(actor) -> dict | None:
+    """The GCS's record of ``actor``: its state (``PENDING_CREATION``, ``ALIVE``, ...) and node;
+    None where it cannot tell. From the GCS, not the state API, which needs a dashboard."""
+    try:
+        from ray._private.state import state
+
+        found = state.actor_table(actor._actor_id.hex())
+    except Exception:
+        return None
+    if not found:
+        return None
+    node = (found.get("Address") or {}).get("NodeID") if found.get("State") == "ALIVE" else None
+    return {"state": found.get("State"), "node_id": node}
+
+
+def spell(resources: dict) -> str:
+    """``{"CPU": 0.5, "GPU": 1.0}`` as ``CPU 0.5, GPU 1``; memory in GiB; Ray's internal keys left out."""
+    parts = []
+    for k, v in sorted(resources.items()):
+        if k.startswith("node:") or k in ("object_store_memory",) or v <= 0:
+            continue
+        parts.append(f"{k} {v / 2**30:.1f} GiB" if k == "memory" else f"{k} {v:g}")
+    return "{" + ", ".join(parts) + "}" if parts else "{}"

@@ -104,6 +104,10 @@ class RayEngine:
         for a in self.scorers:
             faults.kill(a)
 
+    def describe_wait(self) -> str:
+        """What a step blocked now waits for (`services.training.stall`)."""
+        return self.workers.describe_wait()
+
     def fault_counts(self) -> dict:
         return self.workers.counts()
 

@@ -75,9 +75,15 @@ def test_a_killed_campaign_resumes_where_its_runs_are(clone):
                                "--poll-s", "1"], cwd=clone / "repo", env=env, stdout=log, stderr=subprocess.STDOUT,
                               start_new_session=True)
     try:
-        # the first run finished and scored, the second one past its first checkpoint
-        wait_for(lambda: (runs / "lpg-0" / "dense.best.json").exists()
-                 and (ckpts / "groove-0").is_dir() and any(p.name.isdigit() for p in (ckpts / "groove-0").iterdir()),
+        # the first run finished and scored (as the campaign booked it), the second one past
+        # its first checkpoint
+        def booked_done(run):
+            f = runs / run / "attempts.json"
+            return f.exists() and json.loads(f.read_text())[-1].get("status") == "SUCCEEDED" and \
+                json.loads(f.read_text())[-1]["kind"] == "score"
+
+        wait_for(lambda: booked_done("lpg-0") and (ckpts / "groove-0").is_dir()
+                 and any(p.name.isdigit() for p in (ckpts / "groove-0").iterdir()),
                  900, "the first run scored and the second checkpointed", driver)
     finally:
         head = pointer(clone).get("head") or {}

@@ -5,6 +5,7 @@ stand-in learner and buffer actors (the calls' shapes, none of the science), kil
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -373,3 +374,70 @@ def test_a_gpu_learner_lost_while_the_run_starts_is_held_not_waited_for(ray_clus
         assert set(got) == {0} and not w.log.dead
     finally:
         w.close()
+
+
+def test_room_is_the_whole_request_on_one_node():
+    """A node with free GPUs but no free CPU holds no GPU learner, and a node with CPU but no
+    GPU holds none either: room is counted on every resource a replacement asks, node by node."""
+    from services.training import placement
+
+    needs = {"CPU": 0.5, "GPU": 1.0}
+    free = {"w1": {"CPU": 0.0, "GPU": 7.0}, "head": {"CPU": 2.0}}
+    assert placement.device_room(needs, free) == 0
+    assert placement.device_room(needs, {**free, "w2": {"CPU": 1.0, "GPU": 8.0}}) == 2  # its CPU holds two
+    assert placement.device_room({**needs, "memory": 4e9}, {"w2": {"CPU": 1.0, "GPU": 8.0, "memory": 6e9}}) == 1
+    assert placement.device_room({"CPU": 0.5}, free) is None  # CPU learners: shares shrink to fit instead
+
+
+def test_a_replacement_whose_cpu_fits_nowhere_is_held_not_waited_for(ray_cluster, monkeypatch):
+    """The cluster of the documented recipe after a GPU server's loss: the other server has
+    free GPUs but no CPU (its learner and a scorer hold it), the head CPU but no GPU. The
+    replacement starts as a holder at once, rather than as an actor that would sit pending."""
+    import jax
+
+    from services.training import placement
+
+    ray = ray_cluster
+    learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
+    started = []
+
+    def new_learner(i, cpus, node, device=True):
+        started.append((i, device))
+        return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
+
+    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.5,
+                       needs={"CPU": 0.5, "GPU": 1.0})
+    try:
+        w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=0, key=jax.random.PRNGKey(0))
+        monkeypatch.setattr(placement, "free_by_node", lambda: {"w1": {"CPU": 0.0, "GPU": 7.0}, "head": {"CPU": 1.0}})
+        monkeypatch.setattr(placement, "node_cpus", lambda free=False: [0.0, 1.0])
+        kill(w.learners[1])
+        calls = w.step_learners(ray.put(1.0), None)
+        w.gather([s for s, _ in calls], per_node=False)
+        w.curriculum(None, None, [calls[0][1]], *w.dead_rows())
+        assert started[-1] == (1, False) and w.on_hold == {1}
+    finally:
+        w.close()
+
+
+def test_a_wait_on_an_actor_ray_cannot_create_is_described_with_what_it_asks(workers, ray_cluster):
+    """What a stalled step's line says (`services.training.stall`): the call blocked on, and
+    for an actor still pending creation, what it asks for against what the nodes have free."""
+    ray = ray_cluster
+    w = workers
+    pending = ray.remote(num_cpus=0.5, num_gpus=1)(StandInBuffer).remote(1)  # the session cluster has no GPU
+    w.waiting = ("learner 1", pending)
+    w.asked["learner 1"] = {"CPU": 0.5, "GPU": 1.0}
+    from services.training import placement
+
+    for _ in range(50):  # the GCS registers a new actor a moment after the call returns
+        if placement.actor_state(pending) is not None:
+            break
+        time.sleep(0.2)
+    text = w.describe_wait()
+    assert text.startswith("learner 1, not created yet: it asks {CPU 0.5, GPU 1}; free: ") and "CPU" in text
+    w.waiting = ("the buffer's stats", w.buffer)
+    assert w.describe_wait().startswith("the buffer's stats on node ")
+    w.waiting = None
+    assert "coordinator" in w.describe_wait()
+    kill(pending)
