@@ -148,20 +148,26 @@ def optimal_returns(levels: Level) -> jax.Array:
     return jax.lax.map(optimal_return, levels)
 
 
-def optimal_q_values(level: Level, horizon: int) -> jax.Array:
+def optimal_q_values(level: Level, horizon: int, table_size: int = MAX_SIZE,
+                     table_objects: int = MAX_OBJECTS) -> jax.Array:
     """Q for every number of steps left up to a static ``horizon``.
 
-    float32 [horizon, MAX_CELLS, NUM_MASKS, NUM_ACTIONS]; entry n - 1 is Q with n steps
-    left. Only the level's dynamics enter (not its ``max_steps``), because the backup
-    is the same at every step. Meant for small horizons: tests and greedy rollouts.
+    float32 [horizon, table_size · MAX_SIZE, 2**table_objects, NUM_ACTIONS] (by default
+    [horizon, MAX_CELLS, NUM_MASKS, NUM_ACTIONS]); entry n - 1 is Q with n steps left.
+    Only the level's dynamics enter (not its ``max_steps``), because the backup is the
+    same at every step. ``table_size`` and ``table_objects`` (static) bound the level
+    space as in `optimal_value_table`: a level's cells and masks index the smaller table
+    just as they index the full one, so a long horizon fits in memory. Meant for tests
+    and greedy rollouts.
     """
-    backup = _backup_fn(level)
+    num_cells = table_size * MAX_SIZE
+    backup = _backup_fn(level, num_cells, table_objects)
 
     def one_more_step(v, _):
-        q = backup(v)  # [NUM_ACTIONS, MAX_CELLS, NUM_MASKS]
+        q = backup(v)  # [NUM_ACTIONS, cells, masks]
         return jnp.max(q, axis=0), jnp.transpose(q, (1, 2, 0))
 
-    v0 = jnp.zeros((MAX_CELLS, NUM_MASKS), jnp.float32)
+    v0 = jnp.zeros((num_cells, 1 << table_objects), jnp.float32)
     _, qs = jax.lax.scan(one_more_step, v0, None, length=horizon)
     return qs
 
@@ -169,7 +175,8 @@ def optimal_q_values(level: Level, horizon: int) -> jax.Array:
 def greedy_action(q_values: jax.Array, state: EnvState, level: Level) -> jax.Array:
     """The optimal (time-dependent) action in ``state``: int32 [].
 
-    q_values: from `optimal_q_values` with horizon >= level.max_steps.
+    q_values: from `optimal_q_values` with horizon >= level.max_steps (and a table the
+    level fits).
     """
     steps_left = level.max_steps - state.t
     q = q_values[steps_left - 1, state.cell, mask_index(state.present)]  # [NUM_ACTIONS]

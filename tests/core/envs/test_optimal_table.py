@@ -7,7 +7,8 @@ import pytest
 
 from groove_core.envs.gridworld import MAX_SIZE
 from groove_core.envs.levels import LevelDistribution, sample_level
-from groove_core.envs.optimal import optimal_return, optimal_value_table
+from groove_core.envs import gridworld as gw
+from groove_core.envs.optimal import greedy_action, optimal_q_values, optimal_return, optimal_value_table
 
 SPACES = {
     "small": LevelDistribution(min_size=3, max_size=4, wall_cells=2, max_objects=2, max_steps_range=(5, 30)),
@@ -28,3 +29,16 @@ def test_table_sized_dp_equals_the_padded_dp(name):
         np.testing.assert_array_equal(small, full[: size * MAX_SIZE, : 1 << objects])
         assert float(optimal_return(level, size, objects)) == float(optimal_return(level))
     assert max(float(optimal_return(lv)) for lv in levels) > 0.0
+
+
+def test_table_sized_q_values_equal_the_padded_ones():
+    dist = SPACES["small"]
+    size, objects, horizon = dist.max_size, dist.max_objects, 30
+    level = sample_level(jax.random.PRNGKey(1), dist)
+    full = np.asarray(jax.jit(optimal_q_values, static_argnums=1)(level, horizon))
+    small = jax.jit(optimal_q_values, static_argnums=(1, 2, 3))(level, horizon, size, objects)
+    assert small.shape == (horizon, size * MAX_SIZE, 1 << objects, gw.NUM_ACTIONS)
+    np.testing.assert_array_equal(np.asarray(small), full[:, : size * MAX_SIZE, : 1 << objects])
+    # The greedy policy indexes the small table as it does the padded one.
+    state = gw.reset(jax.random.PRNGKey(0), level)
+    assert int(greedy_action(small, state, level)) == int(greedy_action(full, state, level))
