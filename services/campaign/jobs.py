@@ -153,13 +153,21 @@ class Jobs:
 
     def status(self, submission_id: str) -> tuple[str, str]:
         """(status, message); ("LOST", …) for a job this server does not know (its head is gone)."""
+        info = self.info(submission_id)
+        return info["status"], info["message"]
+
+    def info(self, submission_id: str) -> dict:
+        """``{"status", "message", "node"}``: the job's state, Ray's word on it, and the node its
+        driver ran on (None before it started)."""
         try:
             info = self.client.get_job_info(submission_id)
         except RuntimeError as e:
             if "404" in str(e) or "does not exist" in str(e):
-                return "LOST", "the job server does not know this job (its cluster was restarted)"
+                return {"status": "LOST", "message": "the job server does not know this job (its cluster was restarted)",
+                        "node": None}
             raise
-        return str(info.status.value if hasattr(info.status, "value") else info.status), info.message or ""
+        status = str(info.status.value if hasattr(info.status, "value") else info.status)
+        return {"status": status, "message": info.message or "", "node": getattr(info, "driver_node_id", None)}
 
     def stop(self, submission_id: str) -> None:
         try:

@@ -5,6 +5,7 @@ Two places, so that what is committed names nothing of one machine:
     DIR/                         the campaign's evidence (default <home>/campaigns/NAME; any
       campaign.json              folder, e.g. one under docs/, to commit it): the registration
       plan.yaml                  (name, plan sha256, commit, parent run id), the frozen plan,
+      parent_runs.json           parent runs recreated where the registration's store was lost,
       runs/<arm>-<seed>/         per run: attempts.json (every job submitted for it and how it
         attempts.json            ended), trained.json (run id, commits, validation and logging
         trained.json             record), the η files, one <set>.<best|last>.json per scored set
@@ -60,6 +61,13 @@ class Campaign:
         return read_json(self.dir / "campaign.json", {})
 
     @property
+    def parent_run_id(self) -> str:
+        """The MLflow run the campaign's runs hang under: the registration's, or the one that
+        replaced it where its store was lost (`register.restore_parent`)."""
+        history = read_json(self.dir / "parent_runs.json", [])
+        return history[-1]["run_id"] if history else self.record["parent_run_id"]
+
+    @property
     def plan_file(self) -> Path:
         return self.dir / "plan.yaml"
 
@@ -77,11 +85,12 @@ class Campaign:
         d.mkdir(parents=True, exist_ok=True)
         write_json(d / "attempts.json", [*self.attempts(arm, seed), {**attempt, "submitted": _now()}])
 
-    def end_attempt(self, arm: str, seed: int, job: str, status: str, message: str = "") -> None:
+    def end_attempt(self, arm: str, seed: int, job: str, status: str, message: str = "", node: str | None = None) -> None:
         attempts = self.attempts(arm, seed)
         for a in attempts:
             if a["job"] == job and "ended" not in a:
-                a.update(ended=_now(), status=status, **({"message": message[:300]} if message else {}))
+                a.update(ended=_now(), status=status, **({"message": message[:300]} if message else {}),
+                         **({"driver_node": node} if node else {}))
         write_json(self.run_dir(arm, seed) / "attempts.json", attempts)
 
     def trained(self, arm: str, seed: int) -> dict | None:

@@ -81,37 +81,16 @@ def register(plan_path: str, directory: str | None, tracking_uri: str | None, sa
     stated = power.statement(len(plan.seeds), len(plan.seeds), plan.smallest_effect, sd, p.alpha, p.alternative)
     stated["sd_source"] = sd_source
 
-    from services import tracking
-
     uri = tracking_uri or paths.default_tracking_uri()
-    if paths.sqlite_path(uri) is not None:
-        paths.sqlite_path(uri).parent.mkdir(parents=True, exist_ok=True)
-    client = tracking.connect(uri)
     experiment = f"campaign-{plan.name}"
     d = Path(directory) if directory else paths.groove_home() / "campaigns" / plan.name
     d.mkdir(parents=True, exist_ok=True)
     rel_plan = _relative(Path(plan_path), repo)
-    tags = {"groove.campaign": plan.name, "groove.kind": "campaign", "groove.plan_sha256": digest,
-            "groove.plan_file": rel_plan, **tracking.source_tags({"commit": commit, "dirty": "false"}),
-            "mlflow.note.content": plan.description or f"campaign {plan.name}"}
-    params = {"arms": ",".join(plan.arms), "seeds": ",".join(map(str, plan.seeds)), "preset": plan.preset,
-              "checkpoint": plan.checkpoint, "primary": p.label, "alpha": str(p.alpha),
-              "smallest_effect": str(plan.smallest_effect), "sd": f"{sd:.4f}", "sets": ",".join(plan.sets)}
-    try:
-        db = paths.sqlite_path(uri)
-        location = (db.parent / "mlartifacts" / experiment).as_uri() if db is not None else None
-        parent = tracking.start_run(client, experiment, plan.name, tags, params, location)
-        client.log_metric(parent, "campaign/planned_power", stated["power"])
-        client.log_text(parent, Path(plan_path).read_text(), "plan.yaml")
-        client.log_dict(parent, stated, "power.json")
-    except RuntimeFailure:
-        raise
-    except Exception as e:
-        raise RuntimeFailure(f"could not create the campaign's MLflow run in {uri}: {' '.join(str(e).split())[:200]}") \
-            from None
+    record = {"name": plan.name, "plan_file": rel_plan, "plan_sha256": digest, "commit": commit,
+              "experiment": experiment, "power": stated}
+    parent = _parent_run(uri, plan, Path(plan_path).read_text(), record, {})
     (d / "plan.yaml").write_bytes(Path(plan_path).read_bytes())
-    write_json(d / "campaign.json", {"name": plan.name, "plan_file": rel_plan, "plan_sha256": digest, "commit": commit,
-                                     "parent_run_id": parent, "experiment": experiment, "power": stated,
+    write_json(d / "campaign.json", {**record, "parent_run_id": parent,
                                      "registered": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
     campaign = Campaign(plan.name, d, uri)
     campaign.save_pointer()
@@ -119,10 +98,66 @@ def register(plan_path: str, directory: str | None, tracking_uri: str | None, sa
 
     for arm, index in plan.external_runs:
         provenance.write_external(campaign, plan, arm, index, repo / plan.external[arm][index], repo)
+    if plan.external:  # the copies of committed η files stay out of a commit of DIR (trained.json has their sha256)
+        (d / ".gitignore").write_text("".join(f"runs/{arm}-*/eta_*.groove\n" for arm in plan.external))
     say(f"groove campaign: registered {plan.name} at {commit[:10]}: MLflow parent run {parent} "
         f"(experiment {experiment!r}); files in {d}")
     say(power_line(stated, p.alternative))
     return campaign
+
+
+def _parent_run(uri: str, plan, plan_text: str, record: dict, extra_tags: dict) -> str:
+    """The campaign's MLflow parent run: the plan, its sha256, the commit and the power."""
+    from services import tracking
+
+    if paths.sqlite_path(uri) is not None:
+        paths.sqlite_path(uri).parent.mkdir(parents=True, exist_ok=True)
+    client = tracking.connect(uri)
+    p, stated, experiment = plan.primary, record["power"], record["experiment"]
+    tags = {"groove.campaign": plan.name, "groove.kind": "campaign", "groove.plan_sha256": record["plan_sha256"],
+            "groove.plan_file": record["plan_file"], **tracking.source_tags({"commit": record["commit"], "dirty": "false"}),
+            "mlflow.note.content": plan.description or f"campaign {plan.name}", **extra_tags}
+    params = {"arms": ",".join(plan.arms), "seeds": ",".join(map(str, plan.seeds)), "preset": plan.preset,
+              "checkpoint": plan.checkpoint, "primary": p.label, "alpha": str(p.alpha),
+              "smallest_effect": str(plan.smallest_effect), "sd": f"{stated['sd']:.4f}", "sets": ",".join(plan.sets)}
+    try:
+        db = paths.sqlite_path(uri)
+        location = (db.parent / "mlartifacts" / experiment).as_uri() if db is not None else None
+        parent = tracking.start_run(client, experiment, plan.name, tags, params, location)
+        client.log_metric(parent, "campaign/planned_power", stated["power"])
+        client.log_text(parent, plan_text, "plan.yaml")
+        client.log_dict(parent, stated, "power.json")
+    except RuntimeFailure:
+        raise
+    except Exception as e:
+        raise RuntimeFailure(f"could not create the campaign's MLflow run in {uri}: {' '.join(str(e).split())[:200]}") \
+            from None
+    return parent
+
+
+def restore_parent(campaign: Campaign, plan, say=print) -> str:
+    """The parent run the campaign's runs hang under, recreated where the store that held it
+    was lost (a new machine, a deleted ``mlflow.db``): the registration itself is
+    ``campaign.json``, committed before the first run, so it stands; the new parent run
+    carries the same plan, sha256, commit and power, names the run it replaces, and the
+    replacement is written to ``parent_runs.json`` so the report states it."""
+    from services import tracking
+
+    current = campaign.parent_run_id
+    client = tracking.connect(campaign.tracking_uri)
+    try:
+        client.get_run(current)
+        return current
+    except Exception:
+        pass
+    new = _parent_run(campaign.tracking_uri, plan, campaign.plan_file.read_text(), campaign.record,
+                      {"groove.replaces_parent_run": current})
+    history = layout.read_json(campaign.dir / "parent_runs.json", [])
+    write_json(campaign.dir / "parent_runs.json", [*history, {"run_id": new, "replaces": current,
+                                                               "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}])
+    say(f"groove campaign: {campaign.name}: the parent run {current} is not in {campaign.tracking_uri} (its store was "
+        f"lost); recreated from campaign.json as {new}, and the report says so")
+    return new
 
 
 def power_line(stated: dict, alternative: str) -> str:

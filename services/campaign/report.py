@@ -135,7 +135,7 @@ def build(c: Campaign, plan: Plan, record: dict | None = None) -> dict:
         achieved["power_at_observed_sd"] = power.permutation_power(n_a, n_b, plan.smallest_effect, observed,
                                                                    plan.primary.alpha, plan.primary.alternative)
     return {"campaign": plan.name, "commit": record.get("commit"), "plan_sha256": record.get("plan_sha256"),
-            "parent_run_id": record.get("parent_run_id"), **outcome(plan, primary),
+            "parent_run_id": c.parent_run_id if c.record else record.get("parent_run_id"), **outcome(plan, primary),
             "primary": primary, "secondary": secondary,
             "exploratory": [r for role, _, r in comps if role == "exploratory"],
             "power": {"planned": record.get("power"), "achieved": achieved},
@@ -163,7 +163,11 @@ def run_table(c: Campaign, plan: Plan) -> list[dict]:
 
 
 def find_deviations(c: Campaign, plan: Plan) -> list[dict]:
-    out = []
+    out = [{"run": "campaign", "kind": "parent_run_recreated",
+            "text": f"the registration's MLflow parent run {p['replaces']} was lost with the store that held it; runs "
+                    f"started from {p['created']} on are children of {p['run_id']}, recreated from campaign.json "
+                    "(the registration as committed)"}
+           for p in layout.read_json(c.dir / "parent_runs.json", [])]
     for arm, seed in plan.runs + plan.external_runs:
         name = layout.run_name(arm, seed)
         rec, attempts = c.trained(arm, seed), c.attempts(arm, seed)

@@ -78,10 +78,11 @@ class Runner:
             if not attempts or "ended" in attempts[-1]:
                 continue
             job = attempts[-1]["job"]
-            status, message = self.jobs.status(job)
+            info = self.jobs.info(job)
+            status, message = info["status"], info["message"]
             if status in ACTIVE:
                 continue
-            self.c.end_attempt(arm, seed, job, status, message)
+            self.c.end_attempt(arm, seed, job, status, message, node=info.get("node"))
             name = layout.run_name(arm, seed)
             kind = attempts[-1]["kind"]
             if kind == "score":
@@ -157,6 +158,22 @@ class Runner:
         self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} had finished training; booked")
         return True
 
+    def _retire_earlier_run(self, arm: str, seed: int) -> None:
+        """An MLflow run of an earlier attempt that died before its first checkpoint holds
+        nothing to resume: it is deleted (MLflow keeps it, recoverable), so each (arm, seed)
+        has one run, the one that trains."""
+        if not self.c.attempts(arm, seed):
+            return
+        from services import tracking
+
+        client = tracking.connect(self.c.tracking_uri)
+        old = provenance.find_run(client, self.record["experiment"], self.c.name, arm, seed)
+        if old is not None:
+            client.set_terminated(old.info.run_id, "KILLED")
+            client.delete_run(old.info.run_id)
+            self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)}: MLflow run {old.info.run_id} died before "
+                     "its first checkpoint; deleted, and the run starts over")
+
     def _submit_train(self, arm: str, seed: int) -> None:
         ckpt = self.c.checkpoint_dir(arm, seed)
         if _has_checkpoint(ckpt) and self._finished_unbooked(arm, seed):
@@ -168,9 +185,10 @@ class Runner:
             kind = "train"
             if ckpt.exists():
                 shutil.rmtree(ckpt)  # a run that died before its first checkpoint starts over
+            self._retire_earlier_run(arm, seed)
             argv = [*cli, "--preset", self.plan.preset, "--checkpoint-dir", str(ckpt),
                     "--experiment", self.record["experiment"], "--run-name", layout.run_name(arm, seed),
-                    "--parent-run-id", self.record["parent_run_id"], "--tag", f"campaign={self.c.name}",
+                    "--parent-run-id", self.c.parent_run_id, "--tag", f"campaign={self.c.name}",
                     "--tag", f"arm={arm}", "--tag", f"seed={seed}", "--description",
                     f"campaign {self.c.name}: arm {arm}, seed {seed}", "-o", f"seed={seed}", "-o", "registry_model=",
                     *[x for o in self.plan.arm_overrides(arm) for x in ("-o", o)]]

@@ -28,6 +28,9 @@ class _Offline:
     def status(self, job):
         return "RUNNING", ""
 
+    def info(self, job):
+        return {"status": "RUNNING", "message": "", "node": None}
+
 
 def status_lines(campaign, plan) -> list[str]:
     head = (campaign.local() or {}).get("head")
@@ -49,7 +52,7 @@ def status_lines(campaign, plan) -> list[str]:
             extra = f"  job {last['job']} ({last['kind']}, {now})"
         resumed = sum(a["kind"] == "resume" for a in attempts)
         lines.append(f"  {layout.run_name(arm, seed):<24} {s:<9}{f' resumed {resumed}x' if resumed else ''}{extra}")
-    counts = Counter(states.values())
+    counts = Counter(s for r, s in states.items() if r in plan.runs)
     lines.append("  " + ", ".join(f"{counts.get(k, 0)} {k}" for k in ("done", "training", "scoring", "queued", "failed")))
     lines.append("  " + eta(campaign, runner, states))
     return lines

@@ -94,6 +94,9 @@ def _run(args) -> int:
         _say(f"groove campaign: {'started' if started else 'joined'} the campaign's Ray head at {head.state['url']} "
              f"(one run at a time; logs: ray job logs --address {head.state['url']} JOB)")
         client, units = head.client(), 1
+    from services.campaign.register import restore_parent
+
+    restore_parent(campaign, plan, say=_say)
     runner = Runner(campaign, plan, client, code, say=_say)
     stop = threading.Event()
 
@@ -148,8 +151,12 @@ def _code_tree(commit: str):
 def _counts(runner) -> str:
     from collections import Counter
 
-    c = Counter(runner.state(*r) for r in runner.runs)
-    return ", ".join(f"{c.get(k, 0)} {k}" for k in ("done", "training", "scoring", "queued", "failed"))
+    c = Counter(runner.state(*r) for r in runner.plan.runs)
+    text = ", ".join(f"{c.get(k, 0)} {k}" for k in ("done", "training", "scoring", "queued", "failed"))
+    external = runner.plan.external_runs
+    if external:
+        text += f"; external η scored: {sum(runner.state(*r) == 'done' for r in external)} of {len(external)}"
+    return text
 
 
 def _status(args) -> int:
@@ -198,7 +205,7 @@ def _log_report(campaign, built: dict, figures) -> None:
     from services import tracking
 
     client = tracking.connect(campaign.tracking_uri)
-    run_id = campaign.record["parent_run_id"]
+    run_id = campaign.parent_run_id
     for f in ("report.json", "report.md", *(p.name for p in figures)):
         client.log_artifact(run_id, str(campaign.dir / f), "report")
     perm = built["primary"].get("permutation") or {}

@@ -89,6 +89,9 @@ class TrainJobConfig(MetaTrainConfig):
     # The MLflow registered model the run's best and latest η are registered under, with
     # the aliases best and latest ("": none).
     registry_model: str = "groove-eta"
+    # How long the run waits for Ray to create a learner it asked for (a replacement, or one
+    # of the start) before it gives that learner's rows to a holder instead and says so.
+    pending_actor_timeout_s: float = 90.0
 
     # -- derived ---------------------------------------------------------------------
 
@@ -119,7 +122,7 @@ _SERVICE_FIELDS = tuple(
 RESUMABLE_FIELDS = (
     "max_steps", "checkpoint_every", "checkpoints_to_keep", "log_every", "top_levels", "num_scorers",
     "metatest_every", "metatest_levels", "metatest_seeds", "metatest_updates", "tracking_wait_s",
-    "system_metrics_every_s", "registry_model",
+    "system_metrics_every_s", "registry_model", "pending_actor_timeout_s",
 )
 
 
@@ -220,6 +223,8 @@ def validate(cfg: TrainJobConfig) -> None:
         raise UsageError(f"config key 'top_levels' must be >= 0, got {cfg.top_levels}")
     if cfg.system_metrics_every_s < 0:
         raise UsageError(f"config key 'system_metrics_every_s' must be >= 0, got {cfg.system_metrics_every_s}")
+    if cfg.pending_actor_timeout_s <= 0:
+        raise UsageError(f"config key 'pending_actor_timeout_s' must be > 0, got {cfg.pending_actor_timeout_s}")
     if cfg.tracking_wait_s < 0:
         raise UsageError(f"config key 'tracking_wait_s' must be >= 0, got {cfg.tracking_wait_s}")
     if cfg.metatest_every < 0:

@@ -50,6 +50,10 @@ from services.training.fault_log import FaultLog
 MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
 
 
+class _Unplaced(Exception):
+    """A learner Ray did not create within the run's bound (`Workers.pending_bound_s`)."""
+
+
 def lost_errors() -> tuple:
     """What a call on an actor that is gone raises: the actor's death (or, its node lost,
     its connection), or its result lost with that node's object store."""
@@ -75,7 +79,7 @@ class Workers:
     (None: every learner's gradient goes to the coordinator)."""
 
     def __init__(self, new_learner, new_buffer, num_learners: int, per_learner: int, cpu_share: float,
-                 needs: dict | None = None, new_reducer=None):
+                 needs: dict | None = None, new_reducer=None, pending_bound_s: float | None = None, say=None):
         self._new_learner, self._new_buffer, self._new_reducer = new_learner, new_buffer, new_reducer
         self.per_learner, self.cpu_share = per_learner, cpu_share
         self.needs = needs or {"CPU": cpu_share}
@@ -87,6 +91,10 @@ class Workers:
         self.log = FaultLog()
         self._node_of: dict[int, tuple] = {}  # learner index -> (its actor, its node id or the ref of the answer)
         self.waiting: tuple[str, object] | None = None  # the call the driver blocks on now: (what, its actor)
+        # A learner Ray has not created within this bound is given up (its rows go to a holder).
+        self.pending_bound_s = pending_bound_s
+        self.unplaced: set[int] = set()  # learners given up so: their next actor is a holder
+        self.say = say or (lambda line: print(line, flush=True))
         self.asked: dict[str, dict] = {}  # "learner i" -> the resources its current actor asked for
         self.learners = [self._learner(i, None, None) for i in range(num_learners)]
         self.asked.update({f"learner {i}": dict(self.needs) for i in range(num_learners)})
@@ -240,11 +248,39 @@ class Workers:
         for i, ref in zip(learners, refs):
             self.waiting = (f"learner {i}", self.learners[i])
             try:
-                got[i] = ray.get(ref)
+                got[i] = self._get_learner(i, ref)
             except lost_errors():
                 self.log.dead.add(i)
+            except _Unplaced:
+                self._give_up(i)
         self.waiting = None
         return got
+
+    def _get_learner(self, i: int, ref):
+        """``ray.get`` of a call on learner ``i``; `_Unplaced` when the actor is still not
+        created after ``pending_bound_s`` (a call on a created actor is waited for as long as
+        it takes: a slow step is not a placement problem)."""
+        if self.pending_bound_s is None:
+            return ray.get(ref)
+        t0 = time.monotonic()
+        while True:
+            ready, _ = ray.wait([ref], timeout=min(5.0, self.pending_bound_s))
+            if ready:
+                return ray.get(ref)
+            if time.monotonic() - t0 >= self.pending_bound_s:
+                state = placement.actor_state(self.learners[i])
+                if state is not None and state.get("state") in ("PENDING_CREATION", "DEPENDENCIES_UNREADY"):
+                    raise _Unplaced(i)
+
+    def _give_up(self, i: int) -> None:
+        """Learner ``i`` was never created: say so in one line; it is replaced as a holder."""
+        free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
+        asks = placement.spell(self.asked.get(f"learner {i}", {}))
+        self.say(f"groove train: learner {i} was not created in {self.pending_bound_s:.0f} s: it asks {asks}; "
+                 f"free: {free or 'no live node'}; its rows go to a holder until a node has room")
+        kill(self.learners[i])
+        self.unplaced.add(i)
+        self.log.dead.add(i)
 
     def dead_rows(self) -> tuple[list[int], np.ndarray]:
         """The learners noted dead, and the global rows they held (lost rows)."""
@@ -265,12 +301,14 @@ class Workers:
         for who, ref in pending:
             self.waiting = ("the buffer", self.buffer) if who < 0 else (f"learner {who}", self.learners[who])
             try:
-                ray.get(ref)
+                ray.get(ref) if who < 0 else self._get_learner(who, ref)
             except lost_errors():
                 if who < 0:
                     buffer_died = True
                 else:
                     self.log.dead.add(who)
+            except _Unplaced:
+                self._give_up(who)
         self.waiting = None
         if buffer_died:
             self.restore_buffer()
@@ -331,8 +369,11 @@ class Workers:
             kill(self.learners[i])  # first, so that what they held may be free when counted
         cpus = placement.replacement_share(len(dead), self.cpu_share)
         room = placement.device_room({**self.needs, "CPU": cpus})  # the whole request, at the share it asks
-        for n, i in enumerate(dead):
-            device = room is None or n < room
+        placed = 0
+        for i in dead:
+            # one that Ray could not create before goes to a holder, room or not: rejoin moves it
+            device = i not in self.unplaced and (room is None or placed < room)
+            placed += device
             self.learners[i] = self._learner(i, cpus, None, device)
             self.asked[f"learner {i}"] = {**self.needs, "CPU": cpus} if device else {"CPU": cpus}
             self.log.learners_replaced += 1
@@ -407,6 +448,7 @@ class Workers:
         self.learners[i] = new
         self.displaced.discard(i)
         self.on_hold.discard(i)
+        self.unplaced.discard(i)
         self.log.learners_rejoined += 1
         return 1
 

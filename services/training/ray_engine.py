@@ -62,7 +62,7 @@ class RayEngine:
 
         needs = {"CPU": cpu_share, "GPU": 1.0} if use_gpu else {"CPU": cpu_share}
         self.workers = faults.Workers(new_learner, new_buffer, n, job.per_learner, cpu_share, needs,
-                                      actors.node_reducer)
+                                      actors.node_reducer, pending_bound_s=job.pending_actor_timeout_s)
         self._apply = jax.jit(self.trainer.apply_gradient)
         self.timings: dict[str, float] = {}  # seconds of the last step's phases
         self.consistent = True

@@ -519,3 +519,57 @@ def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_
                "steps_short": len(short), "lost_lifetimes": sum(v for v, _ in series["fault/lost_lifetimes"].values()),
                "supervisor_line": next(line for line in console if "the node ended" in line)}
     print("\nFIGURES " + json.dumps(figures))
+
+
+@pytest.mark.slow
+def test_a_campaign_trains_on_both_servers_at_once_through_a_cut_link(cluster):
+    """`groove campaign run --address` from the client host: the smoke campaign (2 arms × 2
+    seeds), each server declaring one run unit, so two runs train at once, one per host. w1's
+    link is cut past the head's node timeout while a run trains there, then its node starts
+    again. The campaign ends with every run trained and scored, one MLflow run each, FINISHED
+    (the interrupted one resumed into its own run), and the deviation reported."""
+    from mlflow import MlflowClient
+
+    work = cluster.root / "campaign"
+    subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(work / "repo")], check=True)
+    env = cluster.env(GROOVE_HOME=str(work / "home"), MLFLOW_DISABLE_TELEMETRY="true")
+    plan = "tests/services/campaign/smoke_plan.yaml"
+    cli = [sys.executable, "-m", "services.cli", "campaign"]
+    reg = cluster.exec("client", [*cli, "register", plan], cwd=work / "repo", env=env, timeout=120)
+    assert reg.returncode == 0, reg.stderr
+    driver = cluster.popen("client", [*cli, "run", "smoke-campaign", "--address", cluster.dashboard_url,
+                                      "--poll-s", "2"], log="campaign", cwd=work / "repo", env=env)
+    runs = work / "home" / "campaigns" / "smoke-campaign" / "runs"
+
+    def training_now() -> list[str]:
+        out = []
+        for f in runs.glob("*/attempts.json"):
+            last = json.loads(f.read_text())[-1]
+            if last["kind"] in ("train", "resume") and "ended" not in last:
+                out.append(f.parent.name)
+        return out
+
+    wait_until(lambda: len(training_now()) == 2, 600, "two runs training at once")
+    time.sleep(20)  # into their steps
+    cluster.cut("w1")
+    time.sleep(25)  # past the head's node timeout
+    cluster.mend("w1")
+    cluster.kill_host("w1")
+    cluster.start_worker("w1", supervised=True)
+    assert driver.wait(timeout=2400) == 0, (cluster.root / "campaign.log").read_text()[-3000:]
+    attempts = {f.parent.name: json.loads(f.read_text()) for f in runs.glob("*/attempts.json")}
+    assert sorted(attempts) == ["groove-0", "groove-1", "lpg-0", "lpg-1"]
+    nodes = {a.get("driver_node") for tries in attempts.values() for a in tries if a["kind"] != "score"}
+    assert len(nodes - {None}) == 2  # runs trained on both servers
+    client = MlflowClient(f"sqlite:///{work / 'home' / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("campaign-smoke-campaign")
+    children = client.search_runs([exp.experiment_id], "tags.campaign = 'smoke-campaign'")
+    assert sorted(r.data.tags["mlflow.runName"] for r in children) == ["groove-0", "groove-1", "lpg-0", "lpg-1"]
+    assert all(r.info.status == "FINISHED" for r in children)
+    assert any(a["kind"] == "resume" for tries in attempts.values() for a in tries)  # the cut run went on
+    rep = cluster.exec("client", [*cli, "report", "smoke-campaign"], cwd=work / "repo", env=env, timeout=300)
+    assert rep.returncode == 0, rep.stderr
+    report = json.loads((work / "home" / "campaigns" / "smoke-campaign" / "report.json").read_text())
+    assert any(d["kind"] in ("resumed", "retried") for d in report["deviations"])
+    print(json.dumps({"test": "campaign_across_hosts", "attempts": {k: [a["kind"] + ":" + a.get("status", "?")
+                                                                       for a in v] for k, v in attempts.items()}}))

@@ -441,3 +441,30 @@ def test_a_wait_on_an_actor_ray_cannot_create_is_described_with_what_it_asks(wor
     w.waiting = None
     assert "coordinator" in w.describe_wait()
     kill(pending)
+
+
+def test_a_learner_ray_cannot_create_goes_to_a_holder_after_the_bound_and_says_so(ray_cluster):
+    """A learner whose actor Ray leaves pending (it asks a GPU that no node has, as a memory or
+    custom resource no node has free would be) is given up after ``pending_bound_s``: one line
+    says which learner, what it asks and what the nodes have free, and its rows go to a holder."""
+    import jax
+
+    ray = ray_cluster
+    learner_cls, buffer_cls = ray.remote(num_cpus=0)(StandInLearner), ray.remote(num_cpus=0)(StandInBuffer)
+    said, started = [], []
+
+    def new_learner(i, cpus, node, device=True):
+        started.append((i, device))
+        cls = learner_cls.options(num_gpus=1) if device and i == 1 else learner_cls  # the session cluster has no GPU
+        return cls.remote(i * PER_LEARNER, PER_LEARNER)
+
+    w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.1,
+                       pending_bound_s=3.0, say=said.append)
+    try:
+        w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=0, key=jax.random.PRNGKey(0))
+        assert started == [(0, True), (1, True), (1, False)] and w.on_hold == {1} and w.unplaced == {1}
+        assert len(said) == 1 and said[0].startswith("groove train: learner 1 was not created in 3 s: it asks {CPU 0.1}")
+        assert "its rows go to a holder" in said[0] and "free: " in said[0]
+        assert ray.get(w.learners[1].lifetimes.remote())["ids"].tolist() == [2, 3]  # its own rows, on the holder
+    finally:
+        w.close()

@@ -1,0 +1,39 @@
+"""A campaign whose MLflow store was lost (a new machine) keeps its registration: the parent run
+is recreated from the committed campaign.json, once, and the report names the replacement."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from services import tracking
+from services.campaign import register, report
+from services.campaign import plan as plan_mod
+from services.campaign.layout import Campaign
+
+HERE = Path(__file__).resolve().parent
+
+
+def test_a_lost_parent_run_is_recreated_once_and_reported(tmp_path):
+    d = tmp_path / "campaign"
+    d.mkdir()
+    shutil.copy(HERE / "smoke_plan.yaml", d / "plan.yaml")
+    plan = plan_mod.load(d / "plan.yaml")
+    lost = "0" * 32
+    record = {"name": plan.name, "plan_file": "plan.yaml", "plan_sha256": plan_mod.sha256(d / "plan.yaml"),
+              "commit": "a" * 40, "parent_run_id": lost, "experiment": f"campaign-{plan.name}",
+              "power": {"runs": [2, 2], "effect": 0.1, "sd": 0.09, "alpha": 0.05, "power": 0.1}}
+    (d / "campaign.json").write_text(json.dumps(record))
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    c = Campaign(plan.name, d, uri)
+    said = []
+    new = register.restore_parent(c, plan, say=said.append)
+    assert new != lost and c.parent_run_id == new and len(said) == 1 and lost in said[0]
+    run = tracking.connect(uri).get_run(new)
+    assert run.data.tags["groove.replaces_parent_run"] == lost
+    assert run.data.tags["groove.plan_sha256"] == record["plan_sha256"]
+    assert json.loads((d / "campaign.json").read_text())["parent_run_id"] == lost  # the registration stands
+    assert register.restore_parent(c, plan, say=said.append) == new and len(said) == 1  # found, not made again
+    found = [x for x in report.find_deviations(c, plan) if x["kind"] == "parent_run_recreated"]
+    assert len(found) == 1 and lost in found[0]["text"] and new in found[0]["text"]
