@@ -18,6 +18,7 @@ from pathlib import Path
 from services.campaign import layout
 from services.campaign.layout import Campaign, write_json
 from services.campaign.plan import Plan
+from services.runtime.errors import RuntimeFailure
 
 SERIES = {"validation_iqm": "validation/gridworld_iqm", "grad_norm": "meta/grad_norm"}
 
@@ -63,6 +64,23 @@ def write_external(c: Campaign, plan: Plan, arm: str, index: int, source: Path, 
     rel = str(source.resolve().relative_to(repo.resolve())) if source.resolve().is_relative_to(repo.resolve()) else source.name
     write_json(d / "trained.json", {"arm": arm, "seed": index, "run": layout.run_name(arm, index), "external": True,
                                     "source_file": rel, "eta": {plan.checkpoint: {"file": eta.name, "sha256": sha256(eta)}}})
+
+
+def restore_external(c: Campaign, arm: str, index: int, repo: Path) -> Path:
+    """The copy of an external η, made again from its committed file where a fresh checkout
+    lacks it (copies are not committed): refused unless its sha256 is the one registered."""
+    record = c.trained(arm, index)
+    which, entry = next(iter(record["eta"].items()))
+    eta = c.run_dir(arm, index) / entry["file"]
+    if not eta.exists():
+        source = repo / record["source_file"]
+        if not source.is_file() or sha256(source) != entry["sha256"]:
+            raise RuntimeFailure(f"{layout.run_name(arm, index)}: {record['source_file']} is missing or is not the η "
+                                 f"registered (sha256 {entry['sha256'][:12]})")
+        tmp = eta.with_name(eta.name + ".tmp")
+        tmp.write_bytes(source.read_bytes())
+        tmp.replace(eta)
+    return eta
 
 
 def stamp_scores(c: Campaign, plan: Plan, arm: str, seed: int, commit: str) -> None:

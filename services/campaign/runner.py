@@ -200,6 +200,10 @@ class Runner:
 
     def _submit_score(self, arm: str, seed: int) -> None:
         d, ckpt = self.c.run_dir(arm, seed), self.c.checkpoint_dir(arm, seed)
+        if arm in self.plan.external:
+            from services.campaign.register import repo_root
+
+            provenance.restore_external(self.c, arm, seed, repo_root())
         steps = []
         for which in dict.fromkeys(w for _, w in self.missing_scores(arm, seed)):
             eta = d / f"eta_{which}.groove"

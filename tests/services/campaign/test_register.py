@@ -37,3 +37,28 @@ def test_a_lost_parent_run_is_recreated_once_and_reported(tmp_path):
     assert register.restore_parent(c, plan, say=said.append) == new and len(said) == 1  # found, not made again
     found = [x for x in report.find_deviations(c, plan) if x["kind"] == "parent_run_recreated"]
     assert len(found) == 1 and lost in found[0]["text"] and new in found[0]["text"]
+
+
+def test_an_external_eta_copy_is_made_again_from_its_committed_file_only_if_it_is_the_same(tmp_path):
+    import hashlib
+
+    import pytest
+
+    from services.runtime.errors import RuntimeFailure
+
+    repo, d = tmp_path / "repo", tmp_path / "campaign"
+    (repo / "etas").mkdir(parents=True)
+    (repo / "etas" / "a.groove").write_bytes(b"eta bytes")
+    run = d / "runs" / "lpg_confirmation-0"
+    run.mkdir(parents=True)
+    digest = hashlib.sha256(b"eta bytes").hexdigest()
+    (run / "trained.json").write_text(json.dumps({"external": True, "source_file": "etas/a.groove",
+                                                  "eta": {"best": {"file": "eta_best.groove", "sha256": digest}}}))
+    from services.campaign import provenance
+
+    c = Campaign("c", d, "")
+    assert provenance.restore_external(c, "lpg_confirmation", 0, repo).read_bytes() == b"eta bytes"
+    (run / "eta_best.groove").unlink()
+    (repo / "etas" / "a.groove").write_bytes(b"another eta")
+    with pytest.raises(RuntimeFailure, match="not the η registered"):
+        provenance.restore_external(c, "lpg_confirmation", 0, repo)
