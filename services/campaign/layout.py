@@ -53,6 +53,7 @@ class Campaign:
     name: str
     dir: Path
     tracking_uri: str
+    more_dirs: tuple[Path, ...] = ()  # read-only: runs of an unregistered study kept in other folders
 
     # -- files ------------------------------------------------------------------------------
 
@@ -72,7 +73,9 @@ class Campaign:
         return self.dir / "plan.yaml"
 
     def run_dir(self, arm: str, seed: int) -> Path:
-        return self.dir / "runs" / run_name(arm, seed)
+        own = self.dir / "runs" / run_name(arm, seed)
+        found = [d / "runs" / run_name(arm, seed) for d in self.more_dirs]
+        return next((d for d in found if d.is_dir()), own) if not own.exists() else own
 
     def checkpoint_dir(self, arm: str, seed: int) -> Path:
         return paths.groove_home() / "checkpoints" / "campaigns" / self.name / run_name(arm, seed)

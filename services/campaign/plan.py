@@ -7,7 +7,7 @@ is scored, and which test decides the question.
     arms:                            # name -> the config keys that make the arm
       l1: {curriculum.score: l1_value_loss}
       groove: {curriculum.score: algorithmic_regret}
-    seeds: 8-13                      # or a list
+    seeds: 8-13                      # or a list; an arm may name its own (`seeds: 3-5` among its keys)
     checkpoint: best                 # best (highest validation IQM) or last
     sets:                            # name -> levels and budget of a scoring set
       mazes_g2: {levels: "maze_g2:64", agent_seeds: 2}
@@ -19,6 +19,7 @@ is scored, and which test decides the question.
     rules: {retries: 1, exclusions: none, incomplete: incomplete}
     external:                        # η trained elsewhere, scored on the same sets as extra arms
       groove_first: [path/to/eta_best.groove, ...]
+    preregistered: false             # only for a plan written after its runs (a report, never `register`)
 
 Validation needs no JAX: a wrong key or value is one line naming its path, with the nearest
 valid name, as the run config's own check says it (exit 2). The arms' config keys are checked
@@ -55,7 +56,7 @@ NAME = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
 
 TOP_KEYS = {"campaign", "description", "preset", "overrides", "arms", "seeds", "checkpoint", "sets", "primary",
             "secondary", "exploratory", "multiplicity", "smallest_effect", "spread", "spread_from", "rules",
-            "external"}
+            "external", "preregistered"}
 SET_KEYS = {"levels", "suite", "agent_seeds", "baseline_seeds", "eval_episodes", "updates"}
 COMPARISON_KEYS = {"a", "b", "set", "normalisation", "statistic", "test", "alternative", "alpha", "checkpoint"}
 RULE_KEYS = {"retries", "exclusions", "incomplete"}
@@ -129,6 +130,14 @@ class Plan:
     rules: Rules
     external: dict[str, tuple[str, ...]]
     description: str = ""
+    arm_seeds: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
+    # False: the plan describes runs that were trained before it was written (a study from
+    # before campaigns): its report states p but calls nothing confirmed or refuted
+    preregistered: bool = True
+
+    def seeds_of(self, arm: str) -> tuple[int, ...]:
+        """The seeds an arm trains: its own where it names them, else the campaign's."""
+        return self.arm_seeds.get(arm, self.seeds)
 
     def arm_overrides(self, arm: str) -> list[str]:
         """``key=value`` overrides of one arm's runs (the shared ones, then the arm's)."""
@@ -138,7 +147,8 @@ class Plan:
     @property
     def runs(self) -> list[tuple[str, int]]:
         """Every (arm, seed), arms interleaved seed by seed: a campaign cut short stays balanced."""
-        return [(arm, seed) for seed in self.seeds for arm in self.arms]
+        every = sorted({s for arm in self.arms for s in self.seeds_of(arm)})
+        return [(arm, seed) for seed in every for arm in self.arms if seed in self.seeds_of(arm)]
 
     @property
     def scores_needed(self) -> list[tuple[str, str]]:
@@ -202,11 +212,14 @@ def parse(data: Any) -> Plan:
     arms_in = _mapping(data["arms"], "arms")
     if len(arms_in) < 2 and not data.get("external"):
         raise UsageError("arms: a campaign compares at least two arms (or one arm and an external one)")
-    arms = {}
+    arms, arm_seeds = {}, {}
     for arm, keys in arms_in.items():
         if not NAME.match(str(arm)):
             raise UsageError(f"arms: {arm!r} is not a name (lower-case letters, digits, - _ .)")
-        arms[str(arm)] = _mapping(keys or {}, f"arms.{arm}")
+        keys = dict(_mapping(keys or {}, f"arms.{arm}"))
+        if "seeds" in keys:  # not a config key: the arm's own seeds (an arm added to finished ones)
+            arm_seeds[str(arm)] = _seeds(keys.pop("seeds"), f"arms.{arm}.seeds")
+        arms[str(arm)] = keys
         _check_run_config(preset, {**overrides, **arms[str(arm)]}, f"arms.{arm}")
     seeds = _seeds(data["seeds"])
     sets = {str(n): _set(str(n), s) for n, s in _mapping(data["sets"], "sets").items()}
@@ -244,7 +257,8 @@ def parse(data: Any) -> Plan:
                 smallest_effect=effect,
                 spread=None if spread is None else _number(spread, "spread", positive=True),
                 spread_from=None if spread_from is None else str(spread_from), rules=rules, external=external,
-                description=str(data.get("description", "")))
+                description=str(data.get("description", "")), arm_seeds=arm_seeds,
+                preregistered=_boolean(data.get("preregistered", True), "preregistered"))
 
 
 # -- pieces ---------------------------------------------------------------------------------
@@ -293,16 +307,22 @@ def _integer(value, key: str, minimum: int = 1) -> int:
     return value
 
 
-def _seeds(value) -> tuple[int, ...]:
+def _boolean(value, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise UsageError(f"{where}: {value!r}: true or false")
+    return value
+
+
+def _seeds(value, where: str = "seeds") -> tuple[int, ...]:
     if isinstance(value, str) and re.fullmatch(r"\d+-\d+", value.strip()):
         lo, hi = map(int, value.split("-"))
         seeds = tuple(range(lo, hi + 1))
     elif isinstance(value, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in value):
         seeds = tuple(value)
     else:
-        raise UsageError(f"seeds: {value!r}: a range 'LO-HI' or a list of whole numbers")
+        raise UsageError(f"{where}: {value!r}: a range 'LO-HI' or a list of whole numbers")
     if len(seeds) < 2 or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise UsageError(f"seeds: {value!r}: at least two distinct seeds, none negative (one run per arm tests nothing)")
+        raise UsageError(f"{where}: {value!r}: at least two distinct seeds, none negative (one run per arm tests nothing)")
     return seeds
 
 

@@ -71,6 +71,9 @@ def register(plan_path: str, directory: str | None, tracking_uri: str | None, sa
         raise UsageError(f"campaign {plan.name!r} is registered with another plan (sha256 "
                          f"{existing.record.get('plan_sha256', '?')[:12]}, this one {digest[:12]}): a registered plan is "
                          "frozen; a new plan is a new campaign (give it a new 'campaign' name)")
+    if not plan.preregistered:
+        raise UsageError(f"plan {plan_path}: preregistered: false describes runs trained before the plan; "
+                         "`groove campaign report --plan` reads those, `register` takes a plan for runs not yet trained")
     commit = clean_commit(repo)
     for arm, files in plan.external.items():
         for f in files:
@@ -78,7 +81,8 @@ def register(plan_path: str, directory: str | None, tracking_uri: str | None, sa
                 raise UsageError(f"external.{arm}: {f}: no such file in the repository")
     sd, sd_source = spread_of(plan, lambda n: Campaign.find(n))
     p = plan.primary
-    stated = power.statement(len(plan.seeds), len(plan.seeds), plan.smallest_effect, sd, p.alpha, p.alternative)
+    stated = power.statement(len(plan.seeds_of(p.a)), len(plan.seeds_of(p.b)), plan.smallest_effect, sd, p.alpha,
+                             p.alternative)
     stated["sd_source"] = sd_source
 
     uri = tracking_uri or paths.default_tracking_uri()

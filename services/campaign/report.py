@@ -79,7 +79,7 @@ def comparison(c: Campaign, plan: Plan, comp: Comparison) -> dict:
 
 
 def _arm_runs(c: Campaign, plan: Plan, arm: str) -> list[tuple[str, int]]:
-    seeds = range(len(plan.external[arm])) if arm in plan.external else plan.seeds
+    seeds = range(len(plan.external[arm])) if arm in plan.external else plan.seeds_of(arm)
     return [(layout.run_name(arm, s), s) for s in seeds]
 
 
@@ -89,6 +89,8 @@ def outcome(plan: Plan, primary: dict) -> dict:
         return {"outcome": plan.rules.incomplete, "why": "planned runs are missing their scores: "
                 + ", ".join(n for v in primary["missing"].values() for n in v)}
     p, d = primary["permutation"]["p"], primary["difference"]
+    if not plan.preregistered:  # a test chosen after seeing the runs confirms nothing
+        return {"outcome": f"exploratory (not pre-registered): p {'below' if p <= alpha else 'not below'} α"}
     if p <= alpha:
         verdict = "confirmed"
     elif (alt == "greater" and d <= 0) or (alt == "less" and d >= 0):
@@ -216,7 +218,9 @@ def markdown(report: dict, plan: Plan) -> str:
                      f"({ach['runs'][0]} against {ach['runs'][1]}, SD {ach['sd']:.3f}): {ach['power']:.2f}"
                      + (f"; at the observed SD {ach['observed_sd']:.3f}: {ach['power_at_observed_sd']:.2f}."
                         if "observed_sd" in ach else "."))
-    lines += ["", f"Plan sha256 `{(report.get('plan_sha256') or '')[:12]}`, commit `{(report.get('commit') or '')[:10]}`.",
+    lines += ["", f"Plan sha256 `{(report.get('plan_sha256') or '')[:12]}`, " + (
+                  f"registered at commit `{report['commit'][:10]}`." if report.get("commit") else
+                  "not registered (the runs' own commits are in their trained.json)."),
               "", "## Comparisons", "",
               "| role | comparison | tasks | a (mean) | b (mean) | difference [95 % CI] | p | p adjusted | Welch p |",
               "|---|---|---|---|---|---|---|---|---|"]

@@ -36,7 +36,12 @@ def add_parser(sub) -> None:
                            ("report", _report, "the pre-registered outcome, runs, p, power, deviations")):
         v = verbs.add_parser(verb, help=text)
         v.add_argument("name", metavar="NAME", nargs="?" if verb == "report" else None)
-        v.add_argument("--dir", default=None, help="the campaign's files, where register put them elsewhere")
+        if verb == "report":
+            v.add_argument("--dir", action="append", default=None,
+                           help="the campaign's files, where register put them elsewhere; with --plan, repeat it to "
+                                "read runs kept in several folders (the report goes to the first)")
+        else:
+            v.add_argument("--dir", default=None, help="the campaign's files, where register put them elsewhere")
         if verb == "run":
             v.add_argument("--address", default=None, metavar="URL",
                            help="a Ray cluster's job server (http://head:8265); default: a head of its own on 127.0.0.1")
@@ -179,11 +184,14 @@ def _report(args) -> int:
         if not args.dir or args.name:
             raise UsageError("report --plan PLAN takes --dir DIR (the runs' files) and no NAME")
         plan = plan_mod.load(args.plan)
-        campaign = Campaign(plan.name, Path(args.dir), "")
+        campaign = Campaign(plan.name, Path(args.dir[0]), "", tuple(Path(d) for d in args.dir[1:]))
         record = {"plan_sha256": plan_mod.sha256(Path(args.plan)), "name": plan.name}
     else:
         if not args.name:
             raise UsageError("report NAME (or --plan PLAN --dir DIR)")
+        if args.dir and len(args.dir) > 1:
+            raise UsageError("report NAME takes one --dir (several are for --plan: an unregistered study's folders)")
+        args.dir = args.dir[0] if args.dir else None
         campaign, plan = _load(args)
         record = campaign.record
     if not campaign.record:

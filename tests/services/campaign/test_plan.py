@@ -38,6 +38,15 @@ def test_the_smoke_plan_and_the_committed_plans_parse():
         plan_mod.load(f)
 
 
+def test_an_arm_may_train_its_own_seeds_interleaved_with_the_others():
+    data = smoke()
+    data["arms"]["lpg"]["seeds"] = [1, 5]
+    p = plan_mod.parse(data)
+    assert p.seeds_of("lpg") == (1, 5) and "seeds" not in p.arms["lpg"]
+    assert [s for _, s in p.runs] == sorted(s for _, s in p.runs)
+    assert {r for r in p.runs if r[0] == "lpg"} == {("lpg", 1), ("lpg", 5)}
+
+
 @pytest.mark.parametrize("edit, words", [
     (lambda d: d.update(prmary=d.pop("primary")), ["'prmary'", "did you mean 'primary'"]),
     (lambda d: d["primary"].update(set="dens"), ["primary.set", "did you mean 'dense'"]),
@@ -51,6 +60,8 @@ def test_the_smoke_plan_and_the_committed_plans_parse():
     (lambda d: d.pop("spread"), ["spread"]),
     (lambda d: d["primary"].update(b="groove"), ["itself"]),
     (lambda d: d.update(external={"old": ["/abs/eta.groove"]}), ["relative to the repository"]),
+    (lambda d: d["arms"]["lpg"].update(seeds=[3]), ["arms.lpg.seeds", "one run per arm"]),
+    (lambda d: d.update(preregistered="no"), ["preregistered", "true or false"]),
 ])
 def test_a_wrong_key_or_value_is_one_line_with_its_path(edit, words):
     data = smoke()

@@ -82,3 +82,26 @@ def test_resumes_and_failures_come_from_the_jobs():
     kinds = {d["kind"]: d for d in deviations.attempt_deviations(attempts)}
     assert kinds["resumed"]["count"] == 2 and "cluster went away" in kinds["resumed"]["text"]
     assert kinds["retried"]["count"] == 1 and "boom" in kinds["retried"]["text"]
+
+
+def _study(plan_file: str, *dirs: str):
+    plan = plan_mod.load(REPO / "campaigns" / plan_file)
+    more = tuple(REPO / "docs" / "results" / "groove_vs_lpg" / d for d in dirs)
+    return report.build(Campaign(plan.name, more[0], "", more[1:]), plan, {}), plan
+
+
+def test_the_exploratory_studies_reproduce_from_their_plans_and_confirm_nothing():
+    """L1's +0.194 over GROOVE at p 0.036 (3 against 5 runs, two-sided) and the capacity-160 arm's
+    −0.017 at p 0.964, as the deleted fidelity script computed them; neither plan was written
+    before its runs, so neither outcome is called confirmed."""
+    r, plan = _study("fidelity_scores.yaml", "fidelity2", "confirm")
+    p = r["primary"]
+    assert [round(x, 4) for x in p["arms"]["l1"]["per_run"]] == [0.4202, 0.3531, 0.3356]
+    assert p["difference"] == pytest.approx(0.19445, abs=1e-4) and p["permutation"]["p"] == pytest.approx(2 / 56)
+    assert r["outcome"].startswith("exploratory") and "confirmed" not in r["outcome"]
+    pvl = next(e for e in r["exploratory"] if e["a"] == "pvl" and e["b"] == "groove" and e["set"] == "mazes64")
+    assert pvl["permutation"]["p"] == pytest.approx(18 / 56)
+    r, _ = _study("fidelity_cap160.yaml", "fidelity", "confirm")
+    assert r["primary"]["difference"] == pytest.approx(-0.01674, abs=1e-4)
+    assert r["primary"]["permutation"]["p"] == pytest.approx(54 / 56)
+    assert ("groove_cap160-4", "lost_validation") in {(d["run"], d["kind"]) for d in r["deviations"]}
