@@ -50,12 +50,21 @@ def status_lines(campaign, plan) -> list[str]:
             last = attempts[-1]
             now = last.get("status") or (jobs.status(last["job"])[0] if live else "booked as in flight")
             extra = f"  job {last['job']} ({last['kind']}, {now})"
+            if live and "ended" not in last:
+                step = last_progress(jobs.logs(last["job"]))
+                extra += f": {step}" if step else ""
         resumed = sum(a["kind"] == "resume" for a in attempts)
         lines.append(f"  {layout.run_name(arm, seed):<24} {s:<9}{f' resumed {resumed}x' if resumed else ''}{extra}")
     counts = Counter(s for r, s in states.items() if r in plan.runs)
     lines.append("  " + ", ".join(f"{counts.get(k, 0)} {k}" for k in ("done", "training", "scoring", "queued", "failed")))
     lines.append("  " + eta(campaign, runner, states))
     return lines
+
+
+def last_progress(log: str) -> str:
+    """The job's latest progress line (`groove train` writes one each 5 %: meta-step, rate, ETA)."""
+    lines = [ln.strip() for ln in log.splitlines() if ln.strip().startswith(("meta-step", "metatest"))]
+    return lines[-1][:120] if lines else ""
 
 
 def eta(campaign, runner, states) -> str:

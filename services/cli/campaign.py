@@ -97,7 +97,8 @@ def _run(args) -> int:
         head, started = jobs_mod.LocalHead.attach_or_start(campaign.local().get("head"))
         campaign.save_pointer(head=head.state)
         _say(f"groove campaign: {'started' if started else 'joined'} the campaign's Ray head at {head.state['url']} "
-             f"(one run at a time; logs: ray job logs --address {head.state['url']} JOB)")
+             f"(one run at a time; a job's log: RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH={head.state['token']} "
+             f"ray job logs --address {head.state['url']} JOB)")
         client, units = head.client(), 1
     from services.campaign.register import restore_parent
 
