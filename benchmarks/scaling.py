@@ -138,7 +138,9 @@ def main(argv=None) -> None:
     loopback_ray()  # before ray is imported: every server of this cluster on 127.0.0.1
     import ray
 
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/jaxcache")
+    from services.runtime import paths
+
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(paths.groove_home() / "jax_cache"))  # groove's own
     temp = tempfile.mkdtemp(prefix="groove-scaling-", dir="/tmp")
     ray.init(num_cpus=args.num_cpus, include_dashboard=False, _temp_dir=temp, log_to_driver=False,
              _node_ip_address="127.0.0.1")

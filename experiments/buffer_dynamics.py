@@ -1,10 +1,10 @@
 """What a fidelity arm changes in training: the buffer's and the lifetimes' series, per run.
 
-    python experiments/buffer_dynamics.py --campaign groove=/work/campaign/confirm \
-        --campaign groove_cap160=/work/campaign/fidelity --seeds 3-5 --from-step 400 \
+    python experiments/buffer_dynamics.py --campaign groove=$CONFIRM --campaign groove_cap160=$FIDELITY \
+        --seeds 3-5 --from-step 400 \
         --out docs/results/groove_vs_lpg/fidelity/buffer_dynamics.json
 
-Each campaign directory is laid out as a campaign's (``mlflow.db`` beside ``runs/``;
+``$CONFIRM`` and ``$FIDELITY`` are the folders those campaigns ran in. Each is laid out as a campaign's (``mlflow.db`` beside ``runs/``;
 each ``runs/<arm>-<seed>/trained.json`` names its MLflow run). The MLflow stores are not
 committed, so this reads them where the campaign ran and writes what it found to ``--out``.
 Per run and series: the mean over the logged steps from ``--from-step`` on (the buffer at

@@ -168,7 +168,9 @@ def main(argv=None) -> None:
     p.add_argument("--validate-every", type=int, default=200)
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/jaxcache")
+    from services.runtime import paths
+
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(paths.groove_home() / "jax_cache"))  # groove's own
     for arm in ARMS:
         run_arm(arm, out, args.steps, args.validate_every)
         print(json.dumps({"arm": arm, **json.loads((out / arm / "done.json").read_text())}), flush=True)

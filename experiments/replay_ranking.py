@@ -1,7 +1,7 @@
 """Where the replay ranks its levels: among all stored levels (today) or among the eligible ones only.
 
-    PYTHONPATH=/work/frozen/train_e360fff5 python experiments/replay_ranking.py \
-        --runs /work/campaign/confirm/runs --out docs/results/replay_ranking.json
+    PYTHONPATH=$TRAIN_TREE python experiments/replay_ranking.py \
+        --runs $CONFIRM/runs --out docs/results/replay_ranking.json   # $TRAIN_TREE: a worktree of e360fff
 
 A replay may draw only stored levels that no current lifetime holds (`LevelSampler.eligible`).
 Today the buffer ranks and mixes over *every* stored level, P = (1 − ρ)·P_S + ρ·P_C, then

@@ -1,6 +1,6 @@
 """Does a later commit train what an earlier one trained? η bit for bit after N meta-steps.
 
-    python experiments/same_training.py --trees /work/frozen/train_e360fff5 /work/main \
+    python experiments/same_training.py --trees $OLD_TREE $NEW_TREE \
         [--preset cpu] [--steps 60] [-o curriculum.score=algorithmic_regret ...] [--out DIR]
     python experiments/same_training.py --eta-files A.groove B.groove ...
 
@@ -111,7 +111,7 @@ def main(argv=None) -> None:
         work.mkdir(parents=True)
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True).stdout.strip()
         got.append(leaves(train(tree.resolve(), work.resolve(), args.preset, args.steps, args.seed, args.override)))
-        print(json.dumps({"tree": str(tree), "commit": commit, "leaves": len(got[-1])}), flush=True)
+        print(json.dumps({"commit": commit, "leaves": len(got[-1])}), flush=True)  # a tree's path names only one machine
     diffs, same = max_abs_diffs(got[0], got[1:])
     print(json.dumps({"preset": args.preset, "steps": args.steps, "seed": args.seed, "overrides": args.override,
                       "max_abs_diff_per_leaf": diffs, "identical": same}), flush=True)

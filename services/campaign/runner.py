@@ -158,6 +158,13 @@ class Runner:
         self.say(f"campaign {self.c.name}: {layout.run_name(arm, seed)} had finished training; booked")
         return True
 
+    def _keep_error_log(self, arm: str, seed: int, ckpt: Path) -> None:
+        """The traceback of an attempt that died before its first checkpoint, kept beside its
+        attempts (the checkpoint folder that held it is about to be cleared)."""
+        attempts = self.c.attempts(arm, seed)
+        if (ckpt / "error.log").exists() and attempts:
+            shutil.copyfile(ckpt / "error.log", self.c.run_dir(arm, seed) / f"error-{attempts[-1]['job']}.log")
+
     def _retire_earlier_run(self, arm: str, seed: int) -> None:
         """An MLflow run of an earlier attempt that died before its first checkpoint holds
         nothing to resume: it is deleted (MLflow keeps it, recoverable), so each (arm, seed)
@@ -184,6 +191,7 @@ class Runner:
         else:
             kind = "train"
             if ckpt.exists():
+                self._keep_error_log(arm, seed, ckpt)
                 shutil.rmtree(ckpt)  # a run that died before its first checkpoint starts over
             self._retire_earlier_run(arm, seed)
             argv = [*cli, "--preset", self.plan.preset, "--checkpoint-dir", str(ckpt),

@@ -70,6 +70,7 @@ def connect_ray(address: str | None, dashboard: bool = False) -> bool:
     if address is not None:
         reachable(address)
     if ray.is_initialized():
+        _condense_node_messages()
         return False  # e.g. a test session's cluster, or a caller that set one up
     if address is None:
         loopback_ray()
@@ -93,7 +94,25 @@ def connect_ray(address: str | None, dashboard: bool = False) -> bool:
     except Exception as e:  # ray raises RuntimeError/ValueError for auth and version problems
         raise RuntimeFailure(f"could not start or join Ray ({address or 'local'}): {one_line(e, 300)}") from None
     _say_token_once()
+    _condense_node_messages()
     return True
+
+
+def _condense_node_messages() -> None:
+    """Ray's forwarded node messages (a node marked dead, a raylet's stack dump) as one line
+    each (`ray_messages`)."""
+    import ray._private.worker as worker
+
+    from services.runtime import ray_messages
+
+    node = getattr(worker, "_global_node", None)
+    try:
+        log_dir = node.get_logs_dir_path() if node is not None else None
+    except Exception:
+        log_dir = None
+    if not ray_messages.install(lambda m: print(m, flush=True), log_dir):
+        print("groove: this Ray has no print_to_stdstream to wrap; its node messages reach the output as Ray "
+              "writes them", flush=True)
 
 
 _TOKEN_SAID: list[bool] = []

@@ -50,6 +50,12 @@ from services.training.fault_log import FaultLog
 MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
 
 
+def _free_text() -> str:
+    """What each live node has free, in one line (node id prefix and resources)."""
+    free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
+    return free or "no live node"
+
+
 class _Unplaced(Exception):
     """A learner Ray did not create within the run's bound (`Workers.pending_bound_s`)."""
 
@@ -260,7 +266,9 @@ class Workers:
         """``ray.get`` of a call on learner ``i``; `_Unplaced` when the actor is still not
         created after ``pending_bound_s`` (a call on a created actor is waited for as long as
         it takes: a slow step is not a placement problem)."""
-        if self.pending_bound_s is None:
+        if self.pending_bound_s is None or i in self.unplaced:
+            # a holder asks only a CPU share: it is waited for (a slow worker start under load
+            # must not be given up again and again; the stall watch says what it waits for)
             return ray.get(ref)
         t0 = time.monotonic()
         while True:
@@ -274,10 +282,9 @@ class Workers:
 
     def _give_up(self, i: int) -> None:
         """Learner ``i`` was never created: say so in one line; it is replaced as a holder."""
-        free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
         asks = placement.spell(self.asked.get(f"learner {i}", {}))
         self.say(f"groove train: learner {i} was not created in {self.pending_bound_s:.0f} s: it asks {asks}; "
-                 f"free: {free or 'no live node'}; its rows go to a holder until a node has room")
+                 f"free: {_free_text()}; its rows go to a holder until a node has room")
         kill(self.learners[i])
         self.unplaced.add(i)
         self.log.dead.add(i)
@@ -374,6 +381,10 @@ class Workers:
             # one that Ray could not create before goes to a holder, room or not: rejoin moves it
             device = i not in self.unplaced and (room is None or placed < room)
             placed += device
+            if not device and i not in self.unplaced:
+                self.say(f"groove train: learner {i} is replaced by a holder: no live node has room for "
+                         f"{placement.spell({**self.needs, 'CPU': cpus})} (free: {_free_text()}); it moves back when "
+                         "one has")
             self.learners[i] = self._learner(i, cpus, None, device)
             self.asked[f"learner {i}"] = {**self.needs, "CPU": cpus} if device else {"CPU": cpus}
             self.log.learners_replaced += 1

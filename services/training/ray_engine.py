@@ -44,8 +44,7 @@ class RayEngine:
         learner_cls = actors.learner_actor(use_gpu, cpu_share)
         buffer_cls = actors.level_buffer_actor(cpu_share)
         # Antagonists are tabular A2C agents: CPU work, whatever the learners run on.
-        self.scorers = [scorers.start_scorer(job.global_core(), cpu_share) for _ in range(job.num_scorers)]
-        ray.get([a.ready.remote() for a in self.scorers])
+        self.scorers = scorers.start_scorers(job.global_core(), job.num_scorers, cpu_share, job.pending_actor_timeout_s)
 
         def new_learner(i: int, cpus: float | None, node: str | None, device: bool = True):
             opts = {} if cpus is None else {"num_cpus": cpus}

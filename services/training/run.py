@@ -23,6 +23,7 @@ from services.training.coordinator import Coordinator
 from services.training.engine import Engine, LocalEngine
 from services.training.periodic_metatest import PeriodicMetatest
 from services.training.ray_engine import RayEngine
+from services.training.stall import StallWatch
 
 
 def make_engine(job: TrainJobConfig, use_gpu: bool = False) -> Engine:
@@ -73,7 +74,13 @@ class TrainingRun:
     def start(self, resume: bool) -> int:
         """The first state: the last intact checkpoint's (``resume``) or the seed's.
         Returns the meta-step the run goes on from."""
-        return self.coordinator.start_from_checkpoint() if resume else self.coordinator.start_fresh()
+        describe = getattr(self.engine, "describe_wait", None)
+        watch = StallWatch(describe, lambda line: print(line, flush=True), starting=True).start() if describe else None
+        try:
+            return self.coordinator.start_from_checkpoint() if resume else self.coordinator.start_fresh()
+        finally:
+            if watch is not None:
+                watch.stop()
 
     def run(self, stop: threading.Event, on_step: Callable | None = None) -> bool:
         """Meta-steps up to ``job.max_steps``, or until ``stop`` is set (then the step in

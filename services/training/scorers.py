@@ -37,6 +37,7 @@ from groove_core.curriculum.curriculum import Curriculum
 from groove_core.metatrain import MetaTrainConfig, trainer_for
 from groove_core.records import AntagonistJob, AntagonistRefresh
 from services.runtime.cluster import actor_env
+from services.runtime.errors import RuntimeFailure
 from services.training import placement
 
 # Scorers run at this niceness: their work has many meta-steps of slack (a level's
@@ -104,6 +105,29 @@ def start_scorer(cfg: MetaTrainConfig, cpus: float):
     cls = ray.remote(num_cpus=cpus, max_restarts=0, scheduling_strategy=placement.SPREAD,
                      runtime_env={"env_vars": actor_env()})(Scorer)
     return cls.remote(cfg, SCORER_NICENESS)
+
+
+def start_scorers(cfg: MetaTrainConfig, n: int, cpus: float, bound_s: float, tries: int = 3) -> list:
+    """``n`` ready scorers. One whose node is lost while it starts (its actor dies before it
+    answers) is started again, sized from what is free then: a helper's start must not end a
+    run. One Ray cannot create within ``bound_s`` is refused in one line, not waited for."""
+    started = [start_scorer(cfg, cpus) for _ in range(n)]
+    for _ in range(tries):
+        lost = []
+        for i, a in enumerate(started):
+            try:
+                ray.get(a.ready.remote(), timeout=bound_s)
+            except ray.exceptions.RayActorError:
+                lost.append(i)
+            except ray.exceptions.GetTimeoutError:
+                free = "; ".join(f"{k[:8]} {placement.spell(r)}" for k, r in placement.free_by_node().items())
+                raise RuntimeFailure(f"scorer {i} was not created in {bound_s:.0f} s: it asks CPU {cpus:g}; free: "
+                                     f"{free or 'no live node'}") from None
+        if not lost:
+            return started
+        for i in lost:
+            started[i] = start_scorer(cfg, placement.replacement_share(1, cpus))
+    raise RuntimeFailure(f"{len(lost)} scorer(s) died while starting, {tries} times over: their nodes keep failing")
 
 
 class LocalPool:

@@ -6,7 +6,8 @@ meta-step ends; when none has ended for several times the recent step time (and 
 step waits for (``describe()``: the calls in flight, which learner, scorer or buffer call,
 on which node, and for an actor Ray has not created yet what it asks for and what the live
 nodes have free), and records ``fault/stalled_s``. The first step of a process (its
-compile) is not a stall: the watch starts counting after it.
+compile) is not a stall: the watch starts counting after it. A run's start (its actors
+handed their rows and the buffer its state) has a watch of its own (``starting``).
 """
 
 from __future__ import annotations
@@ -20,8 +21,12 @@ from typing import Callable
 
 class StallWatch:
     def __init__(self, describe: Callable[[], str], say: Callable[[str], None], record=None, factor: float = 5.0,
-                 floor_s: float = 60.0, every_s: float = 60.0, poll_s: float = 5.0, clock=time.monotonic):
+                 floor_s: float = 60.0, every_s: float = 60.0, poll_s: float = 5.0, clock=time.monotonic,
+                 starting: bool = False):
         self.describe, self.say, self.record = describe, say, record
+        # `starting`: the watch of a run's start (its actors handed their state), which has no
+        # step time yet: it counts from its creation, against ``floor_s``
+        self.starting = starting
         self.factor, self.floor_s, self.every_s, self.poll_s, self.clock = factor, floor_s, every_s, poll_s, clock
         self.recent: deque[float] = deque(maxlen=20)
         self.last_done: float | None = None  # None until the first step (its compile) is done
@@ -30,6 +35,8 @@ class StallWatch:
         self.stalled_s = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        if starting:
+            self.last_done = clock()
 
     def step_done(self, step: int, seconds: float, first: bool = False) -> None:
         if not first:
@@ -54,7 +61,8 @@ class StallWatch:
             what = self.describe()
         except Exception as e:  # a look that fails must not end the run
             what = f"(could not tell: {' '.join(str(e).split())[:120]})"
-        line = (f"groove train: no meta-step for {idle:.0f} s since step {self.step} (recent steps {recent:.1f} s); "
+        line = (f"groove train: still starting after {idle:.0f} s; waiting for {what}" if self.starting else
+                f"groove train: no meta-step for {idle:.0f} s since step {self.step} (recent steps {recent:.1f} s); "
                 f"waiting for {what}")
         if self.record is not None:
             try:

@@ -521,6 +521,58 @@ def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_
     print("\nFIGURES " + json.dumps(figures))
 
 
+def unsupervised(cluster, host: str) -> None:
+    """``host``'s node as `netns_cluster.py up` starts it by default: plain `ray start --block`."""
+    if host not in cluster.supervised:
+        return
+    address = cluster.address(host)
+    cluster.kill_host(host)
+    wait_until(lambda: address not in _alive(cluster), 60, f"{host}'s killed node was never declared dead")
+    cluster.start_worker(host, supervised=False)
+    wait_until(lambda: address in _alive(cluster), 120, f"{host}'s node never joined")
+
+
+@pytest.mark.slow
+def test_the_documented_node_loss_recipe_finishes_and_says_each_event_in_one_line(cluster):
+    """docs/cluster.md §7 as a user follows it (it hung before): w2's node unsupervised, `ray job
+    submit ... groove train --preset smoke --address auto --num-learners 2 --max-steps 60` from
+    the client, w2 cut at about step 20 and mended 40 s later. w1 has GPUs but no CPU free, the
+    head CPU but no GPU, so the replacement is held at once. The run finishes with every step
+    once; its log says the node's loss and the replacement in one line each, and holds no
+    stack trace. Prints the figures docs/cluster.md quotes."""
+    steps = 60
+    unsupervised(cluster, "w2")
+    try:
+        uri = f"sqlite:///{cluster.root / 'recipe.db'}"
+        env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(cluster.root / "home-recipe")}})
+        log = cluster.root / "recipe-job.log"
+        job = cluster.popen("client", [
+            "ray", "job", "submit", "--address", cluster.dashboard_url, "--working-dir", str(ROOT),
+            "--runtime-env-json", env_json, "--", "groove", "train", "--preset", "smoke", "--address", "auto",
+            "--num-learners", "2", "--max-steps", str(steps), "--tracking-uri", uri], log="recipe-job", cwd=str(ROOT))
+        cut_step = wait_for_step(job, log, steps, 20, timeout=900)
+        cut_at = time.time()
+        cluster.cut("w2")
+        time.sleep(40)
+        cluster.mend("w2")
+        client, run = finished_run(job, log, uri, timeout=1500)
+        done_at = time.time()
+        text = log.read_text(errors="replace")
+        assert "StackTrace" not in text and "*** " not in text, text[-3000:]
+        dead = [ln for ln in text.splitlines() if re.search(r"groove: Ray: node \S+ \(id \w+\) was marked dead", ln)]
+        held = [ln for ln in text.splitlines() if "is replaced by a holder" in ln]
+        assert len(dead) == 1 and len(held) == 1, text[-3000:]
+        skipped = client.get_metric_history(run.info.run_id, "meta/skipped")
+        assert sorted(m.step for m in skipped) == list(range(1, steps + 1))  # every step, once
+        on_hold = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "fault/learners_held")}
+        first_held = min(s for s, v in on_hold.items() if v > 0)
+        print("\nFIGURES " + json.dumps({"test": "recipe", "steps": steps, "cut_after_step": cut_step,
+                                         "held_at_step": first_held, "seconds_cut_to_end": round(done_at - cut_at, 1),
+                                         "dead_line": dead[0][:200], "held_line": held[0][:300]}))
+    finally:
+        supervise(cluster, "w2")  # as the other tests expect it
+
+
 @pytest.mark.slow
 def test_a_campaign_trains_on_both_servers_at_once_through_a_cut_link(cluster):
     """`groove campaign run --address` from the client host: the smoke campaign (2 arms × 2

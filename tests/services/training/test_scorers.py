@@ -143,3 +143,36 @@ def test_journal_keeps_each_job_once_and_recomputes(trainer, tmp_path, monkeypat
     assert np.array_equal(trainer.curriculum.antagonist_returns(key, levels, seeds), returns)
     scorer.score(key, restarts.levels, np.array([1, 1, 1, 1]))  # another job: another file
     assert len(list(tmp_path.glob("*.npz"))) == 2 and not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_scorer_lost_while_the_run_starts_is_started_again_and_one_never_created_is_refused(
+        ray_cluster, monkeypatch, tmp_path):
+    """A scorer whose node dies before it answers (seen on the network-namespace cluster: the
+    run failed on it) is replaced; one Ray cannot place is a one-line error after the bound."""
+    import os
+
+    import pytest
+
+    from services.runtime.errors import RuntimeFailure
+    from services.training import scorers
+
+    ray = ray_cluster
+
+    class Flaky:
+        def __init__(self, marker):
+            self.marker = marker
+
+        def ready(self):
+            if not os.path.exists(self.marker):  # the first to answer dies, as on a lost node
+                open(self.marker, "w").close()
+                os._exit(1)
+            return True
+
+    marker, made = str(tmp_path / "died-once"), []
+    flaky = ray.remote(num_cpus=0, max_restarts=0)(Flaky)
+    monkeypatch.setattr(scorers, "start_scorer", lambda cfg, cpus: made.append(cpus) or flaky.remote(marker))
+    assert len(scorers.start_scorers(None, 2, 0.5, bound_s=60)) == 2 and len(made) == 3
+    nowhere = ray.remote(num_cpus=0, resources={"no_such_node": 1})(Flaky)
+    monkeypatch.setattr(scorers, "start_scorer", lambda cfg, cpus: nowhere.remote(marker))
+    with pytest.raises(RuntimeFailure, match=r"scorer 0 was not created in 2 s: it asks CPU 0.5; free: "):
+        scorers.start_scorers(None, 1, 0.5, bound_s=2)

@@ -59,3 +59,14 @@ def test_a_describe_that_fails_does_not_end_the_run():
     watch.step_done(1, 1.0, first=True)
     clock.t += 100.0
     assert "could not tell: state API down" in watch.check()
+
+
+def test_a_start_that_hangs_says_so_a_minute_in():
+    """Seen on the network-namespace cluster: a run stuck handing a learner its rows after a
+    node came back said nothing for fourteen minutes; a start has a watch of its own."""
+    clock = Clock()
+    watch = StallWatch(lambda: "learner 0 on node 3f9a0c1d (alive)", say=None, clock=clock, starting=True)
+    clock.t += 59.0
+    assert watch.check() is None
+    clock.t += 2.0
+    assert watch.check() == "groove train: still starting after 61 s; waiting for learner 0 on node 3f9a0c1d (alive)"

@@ -405,8 +405,9 @@ def test_a_replacement_whose_cpu_fits_nowhere_is_held_not_waited_for(ray_cluster
         started.append((i, device))
         return learner_cls.remote(i * PER_LEARNER, PER_LEARNER)
 
+    said = []
     w = faults.Workers(new_learner, lambda cpus: buffer_cls.remote(2 * PER_LEARNER), 2, PER_LEARNER, cpu_share=0.5,
-                       needs={"CPU": 0.5, "GPU": 1.0})
+                       needs={"CPU": 0.5, "GPU": 1.0}, say=said.append)
     try:
         w.start({"ids": np.arange(4)}, "buffer0", "cache0", next_id=4, step=0, key=jax.random.PRNGKey(0))
         monkeypatch.setattr(placement, "free_by_node", lambda: {"w1": {"CPU": 0.0, "GPU": 7.0}, "head": {"CPU": 1.0}})
@@ -416,6 +417,8 @@ def test_a_replacement_whose_cpu_fits_nowhere_is_held_not_waited_for(ray_cluster
         w.gather([s for s, _ in calls], per_node=False)
         w.curriculum(None, None, [calls[0][1]], *w.dead_rows())
         assert started[-1] == (1, False) and w.on_hold == {1}
+        (line,) = said  # the run says so, once, with what it asked and what was free
+        assert "learner 1 is replaced by a holder" in line and "GPU" in line and "w1" in line
     finally:
         w.close()
 
