@@ -1,12 +1,12 @@
-# A fidelity arm against the confirmation's GROOVE: the PLR buffer at the paper's capacity for this
-# grid (160 levels) rather than our default 500. Written after the runs, as the description of a
+# A fidelity arm against the confirmation's GROOVE: a PLR buffer of 160 levels, which fills by
+# mid-run, rather than our default 500, which never fills at this scale (the paper's holds 4000). Written after the runs, as the description of a
 # study that was not pre-registered: its comparisons are exploratory, whatever the keys call them.
 # The three capacity-160 runs (seeds 3-5, trained at e360fff like the control) are in
 # docs/results/groove_vs_lpg/fidelity/, the control's five in docs/results/groove_vs_lpg/confirm/:
 #   groove campaign report --plan campaigns/fidelity_cap160.yaml \
 #       --dir docs/results/groove_vs_lpg/fidelity --dir docs/results/groove_vs_lpg/confirm
 campaign: fidelity-cap160
-description: PLR capacity 160 (the paper's) against 500 (ours), GROOVE otherwise; exploratory
+description: PLR capacity 160 (a buffer that fills) against 500 (ours), GROOVE otherwise; exploratory
 preset: cpu
 overrides: {log_every: 1, metatest_levels: 32, metatest_seeds: 2, metatest_updates: null}
 arms:

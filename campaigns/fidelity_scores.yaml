@@ -3,7 +3,7 @@
 # pre-registered: every comparison is exploratory (L1's lead here is what campaigns/l1_vs_groove.yaml
 # then pre-registered, on seeds and levels this study never used). PVL and L1 (seeds 3-5) were
 # trained at 13b24e3 and are in docs/results/groove_vs_lpg/fidelity2/; GROOVE and LPG (seeds 3-7,
-# trained at e360fff; the two commits train alike, docs/results.md says how that was checked) in
+# trained at e360fff; the two commits train alike, docs/studies/score_arms.md says how that was checked) in
 # docs/results/groove_vs_lpg/confirm/:
 #   groove campaign report --plan campaigns/fidelity_scores.yaml \
 #       --dir docs/results/groove_vs_lpg/fidelity2 --dir docs/results/groove_vs_lpg/confirm

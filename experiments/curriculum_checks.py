@@ -1,4 +1,4 @@
-"""The measurements behind three curriculum defaults (issue "Curriculum fidelity", §1):
+"""The measurements behind three curriculum defaults:
 the rank temperature β, the number of antagonist seeds, and whether the meta-gradient
 follows θ into the LPG network's inputs.
 

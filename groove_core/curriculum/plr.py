@@ -114,7 +114,7 @@ class LevelSampler:
     ``temperature`` is β, ``staleness_coef`` is ρ. These defaults are the runs' own (the
     run's config takes them from here): the GROOVE paper's capacity 4000 and replay 0.5,
     PLR's rank prioritisation and ρ = 0.1, and β = 1, not PLR's Procgen 0.1. Measured on a
-    cpu-preset run (docs/results.md, "Curriculum defaults"), rank^(−10) puts the replay
+    cpu-preset run (docs/studies/curriculum_defaults.md, "Rank temperature β"), rank^(−10) puts the replay
     mass on the top few levels, which are then in flight and excluded, and what is left is
     so small that the staleness term decides (1/Σp² ≈ 113 of 162 candidates, the top level
     1.8 %); β = 1 keeps a clear preference for high-regret levels among those not in
@@ -131,7 +131,7 @@ class LevelSampler:
     # Which levels a replay's P_S and P_C are computed over: every stored level, the levels in
     # flight then dropped and the rest renormalised ("stored", the runs so far), or only the
     # eligible ones ("eligible"). At β = 0.1 the first turns replay into staleness sampling
-    # whenever the top level is in flight (measured: docs/results.md, "Where the replay
+    # whenever the top level is in flight (measured: docs/studies/curriculum_defaults.md, "Where the replay
     # ranks its levels"); the second keeps PLR's meaning of β and ρ among the levels it may draw.
     rank_among: str = "stored"
 

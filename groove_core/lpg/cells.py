@@ -5,7 +5,7 @@ state), so the LPG network's backward scan runs six small matmuls per step forwa
 twelve more in the backward pass. This cell concatenates the three kernels of each side
 and runs one matmul per side, split into the gates afterwards, as flax's
 `OptimizedLSTMCell` does for the LSTM. On the 2-core CPU a [B, H] × [H, 3H] matmul keeps
-both cores busier than three [H, H] ones (docs/results.md, "A faster meta-step").
+both cores busier than three [H, H] ones (docs/benchmarks.md, "A faster meta-step").
 
 Parameters have the same names, shapes and initialisers as `nn.GRUCell`'s, so both read
 the same η and a fresh η is drawn identically; each output element is the same sum of

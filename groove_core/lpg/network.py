@@ -69,7 +69,7 @@ _BackwardScan = _backward_scan(_ResetCell)
 # the K inner updates; without the checkpoint, autodiff stacks about ten [T, B, H]
 # residuals per step and copies them again at every level of that nesting. Recomputing
 # costs one more forward of the cell, and on the 2-core CPU the meta-step is faster
-# (docs/results.md, "A faster meta-step"). It recomputes the same operations, so results
+# (docs/benchmarks.md, "A faster meta-step"). It recomputes the same operations, so results
 # do not change. prevent_cse=False is safe under scan (JAX's advice) and lets XLA fuse more.
 _BackwardScanRemat = _backward_scan(nn.remat(_ResetCell, prevent_cse=False))
 

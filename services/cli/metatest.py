@@ -338,14 +338,13 @@ def _default_source():
 
 
 def _training_store(source) -> str | None:
-    """The training run's MLflow store, when this machine has it. An η file is portable: one
-    trained elsewhere names a sqlite store that is not here, and its result then goes to the
-    default store, with a line that says so (a store that is here but unreadable still fails)."""
+    """The training run's MLflow store, when this machine has it. An η file is portable: an
+    older one may name a sqlite store of the machine it was trained on, which is not here, and
+    its result then goes to the default store, as a run of its own unless its training run is
+    there too (a store that is here but unreadable still fails)."""
     uri = source.tracking_uri
     db = paths.sqlite_path(uri) if uri else None
     if db is not None and not db.parent.is_dir():
-        print(f"groove metatest: the training run's MLflow store ({uri}) is not on this machine; "
-              "logging to the default store", flush=True)
         return None
     return uri
 
@@ -412,10 +411,8 @@ def run_export(args) -> int:
     from groove_core.portable import export_eta
 
     source = load_source(args)
-    info = source.describe()
-    info.update(tracking_uri=source.tracking_uri, experiment=source.experiment)
     try:
-        export_eta(out, source.rule, source.eta, info)
+        export_eta(out, source.rule, source.eta, source.provenance())
     except OSError as e:
         raise RuntimeFailure(f"could not write {args.out}: {e.strerror or e}") from None
     print(f"groove export-eta: wrote {out} (meta-step {source.step}, method {source.method})", file=sys.stdout)

@@ -265,6 +265,8 @@ def _train(args, plan: _Plan, use_gpu: bool, client, uri: str) -> int:
             "tracking_uri": uri,
             "experiment": job.experiment,
             "preset": plan.preset,
+            # the code that trained it, as η files exported from this checkpoint name it
+            "commit": tracking.git_state().get("commit"),
         }
         training = TrainingRun.assemble(job, ckpt_dir, use_gpu=use_gpu, tracker=tracker, checkpoint_meta=meta,
                                         artifact_dir=artifacts)

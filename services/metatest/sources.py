@@ -27,9 +27,16 @@ class Source:
     experiment: str | None = None
     step: int | None = None
     checkpoint: str | None = None
+    commit: str | None = None  # the commit that trained η, where the checkpoint recorded it
 
     def describe(self) -> dict:
         return {k: getattr(self, k) for k in ("method", "seed", "run_id", "step", "checkpoint")}
+
+    def provenance(self) -> dict:
+        """Where η came from, as an η file records it: the run, its experiment, the step and
+        the commit; no path (a checkpoint folder or a store names one machine only)."""
+        out = {k: getattr(self, k) for k in ("method", "seed", "run_id", "experiment", "step", "commit")}
+        return {k: v for k, v in out.items() if v is not None}
 
     def untrained(self) -> "Source":
         """The η this run started from: the baseline every trained η is compared against."""
@@ -60,6 +67,7 @@ def load_checkpoint(directory: str | Path, which: str | int = "latest") -> Sourc
         experiment=meta.get("experiment"),
         step=restored.step,
         checkpoint=str(Path(directory).resolve()),
+        commit=meta.get("commit"),
     )
 
 
@@ -69,4 +77,5 @@ def load_eta_file(path: str | Path) -> Source:
     src = read_eta_file(path)[0].get("source", {})
     return Source(rule=rule, eta=eta, method=src.get("method") or "lpg", seed=src.get("seed"),
                   run_id=src.get("run_id"), tracking_uri=src.get("tracking_uri"),
-                  experiment=src.get("experiment"), step=src.get("step"), checkpoint=str(Path(path).resolve()))
+                  experiment=src.get("experiment"), step=src.get("step"), checkpoint=str(Path(path).resolve()),
+                  commit=src.get("commit"))

@@ -170,7 +170,7 @@ class RunRegistrar:
     def register(self, alias: str, step: int, rule, eta, info: dict | None = None) -> str:
         if step not in self.versions:
             path = export_eta(self.directory / f"eta_step{step:06d}.groove", rule, eta,
-                              {"run_id": self.run_id, "step": int(step), "tracking_uri": self.uri, **(info or {})})
+                              {"run_id": self.run_id, "step": int(step), **(info or {})})
             self.flush()
             self.versions[step] = register(self.client, self.uri, self.run_id, self.name,
                                            {alias: (path, self.config_file)}, step, self.validated(step))[alias]

@@ -50,12 +50,6 @@ from services.training.fault_log import FaultLog
 MOVE_TIMEOUT_S = 120.0  # how long a rejoin waits for a learner to start on the node that came back
 
 
-def _free_text() -> str:
-    """What each live node has free, in one line (node id prefix and resources)."""
-    free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
-    return free or "no live node"
-
-
 class _Unplaced(Exception):
     """A learner Ray did not create within the run's bound (`Workers.pending_bound_s`)."""
 
@@ -284,7 +278,7 @@ class Workers:
         """Learner ``i`` was never created: say so in one line; it is replaced as a holder."""
         asks = placement.spell(self.asked.get(f"learner {i}", {}))
         self.say(f"groove train: learner {i} was not created in {self.pending_bound_s:.0f} s: it asks {asks}; "
-                 f"free: {_free_text()}; its rows go to a holder until a node has room")
+                 f"free: {placement.free_text()}; its rows go to a holder until a node has room")
         kill(self.learners[i])
         self.unplaced.add(i)
         self.log.dead.add(i)
@@ -383,7 +377,7 @@ class Workers:
             placed += device
             if not device and i not in self.unplaced:
                 self.say(f"groove train: learner {i} is replaced by a holder: no live node has room for "
-                         f"{placement.spell({**self.needs, 'CPU': cpus})} (free: {_free_text()}); it moves back when "
+                         f"{placement.spell({**self.needs, 'CPU': cpus})} (free: {placement.free_text()}); it moves back when "
                          "one has")
             self.learners[i] = self._learner(i, cpus, None, device)
             self.asked[f"learner {i}"] = {**self.needs, "CPU": cpus} if device else {"CPU": cpus}
@@ -514,20 +508,10 @@ class Workers:
         """What the driver is blocked on now, in words (`services.training.stall`): the call,
         its actor's node, and for an actor Ray has not created what it asks for against what
         each live node has free."""
-        waiting = self.waiting
-        if waiting is None:
+        if self.waiting is None:
             return "no actor call (the coordinator's own work)"
-        what, actor = waiting
-        state = placement.actor_state(actor)
-        if state is None:
-            return what
-        if state.get("state") in ("PENDING_CREATION", "DEPENDENCIES_UNREADY"):
-            free = "; ".join(f"{n[:8]} {placement.spell(r)}" for n, r in placement.free_by_node().items())
-            asks = self.asked.get(what, {})
-            return (f"{what}, not created yet: it asks {placement.spell(asks) if asks else 'resources no node has'}; "
-                    f"free: {free or 'no live node'}")
-        node = state.get("node_id")
-        return f"{what} on node {node[:8]} ({state.get('state', '?').lower()})" if node else what
+        what, actor = self.waiting
+        return placement.describe_call(what, actor, self.asked.get(what, {}))
 
     # -- counts ---------------------------------------------------------------------------
 

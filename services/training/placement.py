@@ -131,6 +131,25 @@ def actor_state(actor) -> dict | None:
     return {"state": found.get("State"), "node_id": node}
 
 
+def free_text() -> str:
+    """What each live node has free, in one line (node id prefix and resources)."""
+    free = "; ".join(f"{n[:8]} {spell(r)}" for n, r in free_by_node().items())
+    return free or "no live node"
+
+
+def describe_call(what: str, actor, asks: dict) -> str:
+    """A call the driver waits for, in words: ``what`` (e.g. "learner 1") on its actor's node,
+    or, for an actor Ray has not created, what it asks for against what each node has free."""
+    state = actor_state(actor)
+    if state is None:
+        return what
+    if state.get("state") in ("PENDING_CREATION", "DEPENDENCIES_UNREADY"):
+        return (f"{what}, not created yet: it asks {spell(asks) if asks else 'resources no node has'}; "
+                f"free: {free_text()}")
+    node = state.get("node_id")
+    return f"{what} on node {node[:8]} ({state.get('state', '?').lower()})" if node else what
+
+
 def spell(resources: dict) -> str:
     """``{"CPU": 0.5, "GPU": 1.0}`` as ``CPU 0.5, GPU 1``; memory in GiB; Ray's internal keys left out."""
     parts = []

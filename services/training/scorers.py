@@ -120,9 +120,8 @@ def start_scorers(cfg: MetaTrainConfig, n: int, cpus: float, bound_s: float, tri
             except ray.exceptions.RayActorError:
                 lost.append(i)
             except ray.exceptions.GetTimeoutError:
-                free = "; ".join(f"{k[:8]} {placement.spell(r)}" for k, r in placement.free_by_node().items())
                 raise RuntimeFailure(f"scorer {i} was not created in {bound_s:.0f} s: it asks CPU {cpus:g}; free: "
-                                     f"{free or 'no live node'}") from None
+                                     f"{placement.free_text()}") from None
         if not lost:
             return started
         for i in lost:

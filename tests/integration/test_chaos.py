@@ -1,4 +1,4 @@
-"""Chaos under load (issue 12 §5), behind `slow`:
+"""Chaos under load, behind `slow`:
 
     python -m pytest -m slow -s tests/integration/test_chaos.py
 

@@ -1,6 +1,6 @@
 """GPU learners as Ray schedules them, on a cluster that declares GPUs it does not have.
 
-No GPU is lent to CI, so the GPUs here are Ray's logical resources (``num_gpus=2``) and
+CI has no GPU, so the GPUs here are Ray's logical resources (``num_gpus=2``) and
 JAX, which has no CUDA backend installed, computes on the CPU. What this checks is the
 part that is ours: that `groove train`'s path picks GPU learners on a GPU cluster, that
 each learner holds its own GPU (Ray sets ``CUDA_VISIBLE_DEVICES`` per learner), that the

@@ -557,7 +557,7 @@ def test_the_replay_ranks_among_stored_or_eligible_levels(rank_among):
     """Four stored levels scored 4, 3, 2, 1, equally stale; the top one is in flight. At
     β = 0.1 and ρ = 0.1: ranked among the eligible three, the best of them has rank 1 and
     the staleness term exactly ρ; ranked among all four, then renormalised, ranks 2–4 are
-    nearly flat and staleness decides (docs/results.md, "Where the replay ranks its levels")."""
+    nearly flat and staleness decides (docs/studies/curriculum_defaults.md, "Where the replay ranks its levels")."""
     sampler = plr.LevelSampler(capacity=4, temperature=0.1, staleness_coef=0.1, rank_among=rank_among)
     state = sampler.init(tiny_level(0), num_lifetimes=1).replace(
         scores=jnp.array([4.0, 3.0, 2.0, 1.0]), filled=jnp.ones(4, bool), ids=jnp.arange(4, dtype=jnp.int32),

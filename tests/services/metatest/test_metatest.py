@@ -251,8 +251,9 @@ def training_run(home, tmp_path_factory):
 
 
 def test_an_eta_file_from_another_machine_logs_to_the_default_store(training_run, tmp_path):
-    # An η file names the store it was trained with; on another machine that store is absent,
-    # and the result goes to this machine's default store instead of failing.
+    # An η file exported before η files named no path names the store it was trained with; on
+    # another machine that store is absent, and the result goes, quietly, to this machine's
+    # default store instead of failing.
     _, _, client, job, _, trained = training_run
     elsewhere = "sqlite:////nonexistent-groove-host/mlflow.db"
     eta_file = export_eta(tmp_path / "eta.groove", job.lpg, trained,
@@ -260,7 +261,7 @@ def test_an_eta_file_from_another_machine_logs_to_the_default_store(training_run
     code, stdout, err = cli("metatest", "--eta", str(eta_file), "--suite", "gridworld", "--envs", "heldout_001",
                             *ENOUGH, "--in-process")
     assert code == 0, err
-    assert f"the training run's MLflow store ({elsewhere}) is not on this machine" in stdout
+    assert elsewhere not in stdout + err and "not on this machine" not in stdout
     run_id = stdout.split("MLflow run ")[1].split()[0]
     run = client.get_run(run_id)  # in the default store, a run of its own (its parent is not here)
     assert run.info.status == "FINISHED" and "mlflow.parentRunId" not in run.data.tags
@@ -300,6 +301,11 @@ def test_cli_end_to_end_child_run_export_and_eta_file(training_run, tmp_path):
     eta_file = tmp_path / "eta.groove"
     code, stdout, err = cli("export-eta", "--checkpoint", str(directory), "--out", str(eta_file))
     assert code == 0, err
+    from groove_core.portable import read_eta_file
+
+    provenance = read_eta_file(eta_file)[0]["source"]  # the run, its experiment and step; no path of this machine
+    assert provenance["run_id"] == parent and provenance["step"] == 7 and "experiment" in provenance
+    assert not any(str(v).startswith(("/", "sqlite:")) for v in provenance.values()), provenance
     out2 = tmp_path / "gw2.json"
     code, _, err = cli("metatest", "--eta", str(eta_file), "--suite", "gridworld", "--envs", "heldout_001",
                        *enough, "--in-process", "--no-mlflow", "--json", str(out2))
