@@ -29,10 +29,32 @@ from services.runtime.errors import RuntimeFailure, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
+    def parse_args(self, args=None, namespace=None):
+        """argparse's, with the nearest option named for an unrecognised one (``--resmue``:
+        did you mean '--resume'?), from the options of the command given."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            flag = next((e.split("=")[0] for e in extras if e.startswith("-")), "")
+            near = difflib.get_close_matches(flag, _options(self, ns), n=1, cutoff=0.6) if flag else []
+            self.error(f"unrecognized arguments: {' '.join(extras)}" + (f"; did you mean {near[0]!r}?" if near else ""))
+        return ns
+
     def error(self, message):  # argparse's own errors: one line, exit 2
         # `main` says "groove: error:" already; a subcommand's parser names the command.
         where = self.prog.removeprefix("groove").strip()
         raise UsageError(f"{where}: {_suggest(message)}" if where else _suggest(message))
+
+
+def _options(parser: argparse.ArgumentParser, ns) -> list[str]:
+    """The option strings of ``parser`` and of the subcommands ``ns`` chose, nested."""
+    out = []
+    for action in parser._actions:
+        out += [o for o in action.option_strings if o.startswith("--")]
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = action.choices.get(getattr(ns, action.dest, None) or "")
+            if chosen is not None:
+                out += _options(chosen, ns)
+    return out
 
 
 def _suggest(message: str) -> str:

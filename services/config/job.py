@@ -186,10 +186,16 @@ def _in_range(cfg, key: str, lo: float, hi: float, lo_open=False, hi_open=False)
         raise UsageError(f"config key {key!r} must be in {interval}, got {v!r}")
 
 
-def _choice(cfg, key: str, choices) -> None:
-    v = _get(cfg, key)
-    if v not in choices:
-        raise UsageError(f"config key {key!r} must be one of {', '.join(choices)}, got {v!r}")
+def choices() -> dict[str, tuple[str, ...]]:
+    """The keys whose value is one of a list, and the list (`schema` writes it to its file, so
+    that a wrong value is refused, with the nearest, before JAX is imported)."""
+    return {"curriculum.score": tuple(SCORE_FUNCTIONS), "curriculum.rank_among": tuple(RANK_AMONG),
+            "antagonist.algo": ("a2c", "ppo"), "lpg.cell": ("lstm", "gru"), "lpg.optimizer": ("sgd", "adam"),
+            "learner_device": tuple(LEARNER_DEVICES), "learner_backend": tuple(LEARNER_BACKENDS)}
+
+
+def _choice(cfg, key: str, allowed) -> None:
+    typed_config.choice(_get(cfg, key), allowed, key)
 
 
 def validate(cfg: TrainJobConfig) -> None:
@@ -245,19 +251,17 @@ def validate(cfg: TrainJobConfig) -> None:
         _in_range(cfg, key, 0.0, 1.0)
     for key in ("meta.beta0", "meta.beta1", "meta.beta2", "meta.beta3", "lpg.alpha_y"):
         _in_range(cfg, key, 0.0, math.inf, hi_open=True)
-    _choice(cfg, "curriculum.score", tuple(SCORE_FUNCTIONS))
-    _choice(cfg, "curriculum.rank_among", RANK_AMONG)
-    _choice(cfg, "antagonist.algo", ("a2c", "ppo"))
+    allowed = choices()
+    for key in ("curriculum.score", "curriculum.rank_among", "antagonist.algo"):
+        _choice(cfg, key, allowed[key])
     if cfg.antagonist.max_seeds < cfg.antagonist.seeds:
         raise UsageError(
             f"config key 'antagonist.max_seeds' {cfg.antagonist.max_seeds} is below 'antagonist.seeds' {cfg.antagonist.seeds}"
         )
     if cfg.curriculum.min_fill is not None:
         _in_range(cfg, "curriculum.min_fill", 0.0, 1.0)
-    _choice(cfg, "lpg.cell", ("lstm", "gru"))
-    _choice(cfg, "lpg.optimizer", ("sgd", "adam"))
-    _choice(cfg, "learner_device", LEARNER_DEVICES)
-    _choice(cfg, "learner_backend", LEARNER_BACKENDS)
+    for key in ("lpg.cell", "lpg.optimizer", "learner_device", "learner_backend"):
+        _choice(cfg, key, allowed[key])
     if cfg.learner_backend == "driver" and cfg.num_learners != 1:
         raise UsageError(f"config key 'learner_backend': driver runs one learner, num_learners is {cfg.num_learners}")
     if not cfg.experiment.strip():

@@ -22,6 +22,7 @@ from services.config import typed as typed_config
 from services.runtime.errors import UsageError
 
 SCHEMA_FILE = "schema.json"
+CHOICES_FILE = "choices.json"  # dotted key -> the values it may take (`job.choices`)
 _VOCABULARY = {"int": int, "float": float, "bool": bool, "str": str, "None": type(None)}
 
 
@@ -60,9 +61,24 @@ def load() -> dict:
     return json.loads(resources.files("services").joinpath("config", SCHEMA_FILE).read_text())
 
 
+def load_choices() -> dict[str, list]:
+    return json.loads(resources.files("services").joinpath("config", CHOICES_FILE).read_text())
+
+
+def check_choices(data: dict) -> None:
+    """A UsageError, with the nearest value, for a key of ``data`` set outside its list."""
+    for key, allowed in load_choices().items():
+        node = data
+        for part in key.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            typed_config.choice(node, allowed, key)
+
+
 def check(data: dict, schema: dict | None = None, prefix: str = "") -> None:
     """A UsageError naming the first unknown key or mistyped value of ``data`` (a job's
     merged layers), as building the dataclasses would raise it; nothing when all is well."""
+    top = schema is None
     schema = load() if schema is None else schema
     typed_config.refuse_unknown(data, schema, prefix)
     for name, value in data.items():
@@ -73,6 +89,8 @@ def check(data: dict, schema: dict | None = None, prefix: str = "") -> None:
             check(value, want, key + ".")
         else:
             typed_config.coerce(value, _parse(want), key)
+    if top:
+        check_choices(data)
 
 
 def main() -> None:
@@ -80,8 +98,13 @@ def main() -> None:
     # Imported here: the check above must stay free of JAX, which job.py imports.
     from services.config.job import TrainJobConfig
 
+    from services.config.job import choices
+
     path = resources.files("services").joinpath("config", SCHEMA_FILE)
     path.write_text(json.dumps(schema_of(TrainJobConfig), indent=1) + "\n")
+    print(f"wrote {path}")
+    path = resources.files("services").joinpath("config", CHOICES_FILE)
+    path.write_text(json.dumps({k: list(v) for k, v in choices().items()}, indent=1) + "\n")
     print(f"wrote {path}")
 
 

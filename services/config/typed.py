@@ -195,3 +195,16 @@ def merge(base: dict, update: dict) -> dict:
         else:
             out[k] = v
     return out
+
+
+def choice(value: Any, allowed, key: str):
+    """``value`` when it is one of ``allowed``; else a UsageError naming the key, the list and
+    the nearest (``unifrom`` → did you mean 'uniform'?)."""
+    if value in allowed:
+        return value
+    import difflib
+
+    near = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1, cutoff=0.6)
+    hint = f"; did you mean {near[0]!r}?" if near else ""
+    raise UsageError(f"config key {key!r} must be one of {', '.join(map(str, allowed))}, got {value!r}{hint}")
+

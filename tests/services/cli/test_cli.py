@@ -95,6 +95,10 @@ def test_a_mistyped_command_gets_one_line_with_a_suggestion(capsys):
     assert line.startswith("groove: error: metatest: argument --suite") and line.endswith("did you mean 'minatar'?")
     code, _, err = run_cli(capsys, "zzzz")  # nothing near: no guess
     assert "did you mean" not in one_line_error(err)
+    code, _, err = run_cli(capsys, "train", "--resmue", "x")  # an option, from the command's own
+    assert code == 2 and one_line_error(err).endswith("unrecognized arguments: --resmue x; did you mean '--resume'?")
+    code, _, err = run_cli(capsys, "campaign", "run", "c", "--adress", "u")  # a verb's, nested
+    assert one_line_error(err).endswith("did you mean '--address'?")
 
 
 def test_a_mistyped_config_key_is_refused_before_jax_is_imported():

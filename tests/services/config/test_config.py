@@ -207,6 +207,21 @@ def test_the_schema_file_is_the_dataclasses_schema():
     from services.config import schema
 
     assert schema.load() == schema.schema_of(config.TrainJobConfig)
+    assert schema.load_choices() == {k: list(v) for k, v in config.choices().items()}
+
+
+def test_a_wrong_value_is_refused_before_jax_with_the_nearest():
+    """`-o curriculum.score=unifrom` as `-o curriculum.scor=...` is: from the files, no JAX."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from services.config import layers, schema; from services.runtime.errors import UsageError\n"
+            "try:\n schema.check(layers.job_data('smoke', None, ['curriculum.score=unifrom']))\n"
+            "except UsageError as e:\n print(e)\n"
+            "print('jax' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out[0].endswith("got 'unifrom'; did you mean 'uniform'?") and "curriculum.score" in out[0]
+    assert out[1] == "False"
 
 
 @pytest.mark.parametrize("override", [
