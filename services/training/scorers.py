@@ -116,7 +116,7 @@ def start_scorers(cfg: MetaTrainConfig, n: int, cpus: float, bound_s: float, tri
         lost = []
         for i, a in enumerate(started):
             try:
-                ray.get(a.ready.remote(), timeout=bound_s)
+                _ready(a, bound_s)
             except ray.exceptions.RayActorError:
                 lost.append(i)
             except ray.exceptions.GetTimeoutError:
@@ -127,6 +127,22 @@ def start_scorers(cfg: MetaTrainConfig, n: int, cpus: float, bound_s: float, tri
         for i in lost:
             started[i] = start_scorer(cfg, placement.replacement_share(1, cpus))
     raise RuntimeFailure(f"{len(lost)} scorer(s) died while starting, {tries} times over: their nodes keep failing")
+
+
+def _ready(actor, bound_s: float) -> None:
+    """``actor.ready()``, waited for as long as it takes once Ray has placed the actor (a
+    worker that starts slowly under load is not a placement problem); GetTimeoutError when
+    it is still not placed after ``bound_s``."""
+    ref, waited = actor.ready.remote(), 0.0
+    while True:
+        try:
+            ray.get(ref, timeout=min(5.0, bound_s))
+            return
+        except ray.exceptions.GetTimeoutError:
+            waited += min(5.0, bound_s)
+            state = placement.actor_state(actor)
+            if waited >= bound_s and state is not None and state.get("state") == "PENDING_CREATION":
+                raise
 
 
 class LocalPool:
