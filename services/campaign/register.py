@@ -148,6 +148,9 @@ def restore_parent(campaign: Campaign, plan, say=print) -> str:
     from services import tracking
 
     current = campaign.parent_run_id
+    db = paths.sqlite_path(campaign.tracking_uri)
+    if db is not None:  # a fresh machine: the store's folder may not be there yet
+        db.parent.mkdir(parents=True, exist_ok=True)
     client = tracking.connect(campaign.tracking_uri)
     try:
         client.get_run(current)

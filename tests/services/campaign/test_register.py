@@ -25,7 +25,7 @@ def test_a_lost_parent_run_is_recreated_once_and_reported(tmp_path):
               "commit": "a" * 40, "parent_run_id": lost, "experiment": f"campaign-{plan.name}",
               "power": {"runs": [2, 2], "effect": 0.1, "sd": 0.09, "alpha": 0.05, "power": 0.1}}
     (d / "campaign.json").write_text(json.dumps(record))
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = f"sqlite:///{tmp_path / 'fresh' / 'mlflow.db'}"  # a folder not made yet, as on a new machine
     c = Campaign(plan.name, d, uri)
     said = []
     new = register.restore_parent(c, plan, say=said.append)
