@@ -99,6 +99,11 @@ def stamp_scores(c: Campaign, plan: Plan, arm: str, seed: int, commit: str) -> N
             if not f.exists():
                 continue
             data = json.loads(f.read_text())
+            if Path(str(data.get("checkpoint", ""))).is_absolute():
+                # the η file as the scoring job named it, a path of that machine: named in the
+                # campaign's folder instead, as committed
+                data["checkpoint"] = f"runs/{layout.run_name(arm, seed)}/{Path(data['checkpoint']).name}"
+                write_json(f, data)
             if isinstance(data.get("source"), dict) and data["source"].get("eta_sha256"):
                 continue
             eta = d / f"eta_{which}.groove"

@@ -62,3 +62,16 @@ def test_an_external_eta_copy_is_made_again_from_its_committed_file_only_if_it_i
     (repo / "etas" / "a.groove").write_bytes(b"another eta")
     with pytest.raises(RuntimeFailure, match="not the η registered"):
         provenance.restore_external(c, "lpg_confirmation", 0, repo)
+
+
+def test_a_score_file_names_its_eta_inside_the_campaign_not_by_a_machine_path(tmp_path):
+    from services.campaign import provenance
+
+    plan = plan_mod.load(HERE / "smoke_plan.yaml")
+    c = Campaign(plan.name, tmp_path, "")
+    f = c.score_file("lpg", 0, "dense", "best")
+    f.parent.mkdir(parents=True)
+    f.write_text(json.dumps({"checkpoint": "/some/machine/campaign/runs/lpg-0/eta_best.groove",
+                             "source": {"eta_sha256": "ab" * 32}}))
+    provenance.stamp_scores(c, plan, "lpg", 0, "c" * 40)
+    assert json.loads(f.read_text())["checkpoint"] == "runs/lpg-0/eta_best.groove"
