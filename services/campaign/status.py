@@ -54,7 +54,8 @@ def status_lines(campaign, plan) -> list[str]:
                 step = last_progress(jobs.logs(last["job"]))
                 extra += f": {step}" if step else ""
         resumed = sum(a["kind"] == "resume" for a in attempts)
-        lines.append(f"  {layout.run_name(arm, seed):<24} {s:<9}{f' resumed {resumed}x' if resumed else ''}{extra}")
+        shown = "to score" if s == "queued" and campaign.trained(arm, seed) is not None else s  # trained, not scored
+        lines.append(f"  {layout.run_name(arm, seed):<24} {shown:<9}{f' resumed {resumed}x' if resumed else ''}{extra}")
     counts = Counter(s for r, s in states.items() if r in plan.runs)
     lines.append("  " + ", ".join(f"{counts.get(k, 0)} {k}" for k in ("done", "training", "scoring", "queued", "failed")))
     lines.append("  " + eta(campaign, runner, states))
@@ -68,22 +69,24 @@ def last_progress(log: str) -> str:
 
 
 def eta(campaign, runner, states) -> str:
-    spans = []
-    for (arm, seed), s in states.items():
-        attempts = campaign.attempts(arm, seed)
-        if s == "done" and attempts and all("ended" in a for a in attempts):
-            spans.append(sum(_ts(a["ended"]) - _ts(a["submitted"]) for a in attempts))
-    left = sum(1 for s in states.values() if s in ("queued", "training", "scoring"))
-    if not left:
+    """Training and scoring run side by side (one of each per run unit), so what is left is the
+    longer of the two queues: the runs still to train at the mean time a training took, and the
+    runs (and external η) still to score at the mean time a scoring took; from jobs that ended
+    SUCCEEDED, so a stopped or lost one does not shorten the mean."""
+    spans = {"train": [], "score": []}
+    for arm, seed in runner.runs:
+        for a in campaign.attempts(arm, seed):
+            if a.get("status") == "SUCCEEDED" and "ended" in a:
+                spans["score" if a["kind"] == "score" else "train"].append(_ts(a["ended"]) - _ts(a["submitted"]))
+    to_train = sum(1 for r in runner.plan.runs if campaign.trained(*r) is None and states[r] != "failed")
+    to_score = sum(1 for r, st in states.items() if st not in ("done", "failed"))
+    if not to_score:
         return "ETA: nothing left"
-    if not spans:
-        return f"ETA: unknown until a run is done ({left} to go)"
-    per_run = sum(spans) / len(spans)
-    in_flight = [(a, sd) for (a, sd), s in states.items() if s in ("training", "scoring")]
-    done_share = 0.0
-    for arm, seed in in_flight:
-        started = _ts(campaign.attempts(arm, seed)[-1]["submitted"])
-        done_share += min(0.95, (time.time() - started) / per_run)
-    remaining_s = max(0.0, (left - done_share) * per_run)
+    if (to_train and not spans["train"]) or not spans["score"]:
+        return f"ETA: unknown until a run has trained and one has been scored ({to_train} to train, {to_score} to score)"
+    per_train = sum(spans["train"]) / len(spans["train"]) if spans["train"] else 0.0
+    per_score = sum(spans["score"]) / len(spans["score"])
+    remaining_s = max(to_train * per_train, to_score * per_score)
     finish = time.strftime("%Y-%m-%d %H:%M", time.localtime(time.time() + remaining_s))
-    return f"ETA: {finish} ({remaining_s / 3600:.1f} h: {left} runs to go at {per_run / 60:.0f} min a run, as many at once as ran so far)"
+    return (f"ETA: {finish} ({remaining_s / 3600:.1f} h: {to_train} to train at {per_train / 60:.0f} min, {to_score} to "
+            f"score at {per_score / 60:.0f} min, side by side)")
