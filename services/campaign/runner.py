@@ -31,6 +31,12 @@ from services.campaign.plan import Plan
 from services.runtime import paths
 
 
+def lost_with_its_node(message: str) -> bool:
+    """Whether Ray's word on a FAILED job says its driver's node died (the job supervisor went
+    with it), rather than that ``groove train`` failed."""
+    return "Job supervisor actor died" in message and "node has died" in message
+
+
 def _has_checkpoint(d: Path) -> bool:
     return d.is_dir() and any(p.name.isdigit() for p in d.iterdir())
 
@@ -82,6 +88,8 @@ class Runner:
             status, message = info["status"], info["message"]
             if status in ACTIVE:
                 continue
+            if status == "FAILED" and lost_with_its_node(message):
+                status = "LOST"  # the node that ran its driver went: resumed, not counted against the retries
             self.c.end_attempt(arm, seed, job, status, message, node=info.get("node"))
             name = layout.run_name(arm, seed)
             kind = attempts[-1]["kind"]

@@ -37,3 +37,12 @@ def test_the_eta_is_the_longer_of_the_training_and_the_scoring_queue(tmp_path):
     states = {r: runner.state(*r) for r in runner.runs}
     line = eta(c, runner, states)  # 3 to train at 20 min = 60 min, against 3 to score at 10 min
     assert "(1.0 h: 3 to train at 20 min, 3 to score at 10 min, side by side)" in line, line
+
+
+def test_a_job_whose_drivers_node_died_is_lost_not_failed():
+    from services.campaign.runner import lost_with_its_node
+
+    # as Ray 2.60 words it when the link of the server that runs the job's driver is cut
+    assert lost_with_its_node("Job supervisor actor died: The actor died unexpectedly before finishing this task.\n"
+                              "The actor died because its node has died. Node Id: 2b65c870")
+    assert not lost_with_its_node("Job entrypoint command failed with exit code 1, last available logs: ...")
