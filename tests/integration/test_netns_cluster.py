@@ -68,16 +68,18 @@ def _alive(cluster) -> list[str]:
     return cluster.resources()["nodes"]
 
 
-def supervise(cluster, host: str) -> None:
+def supervise(cluster, host: str, supervised: bool = True) -> None:
     """``host``'s node started again under deploy/ray/supervise.py, as a server's supervisor
-    runs it (its console: ``root/<host>-supervisor.log``); nothing to do if it already is."""
-    if host in cluster.supervised:
+    runs it (its console: ``root/<host>-supervisor.log``), or, ``supervised=False``, as
+    `netns_cluster.py up` starts it by default (plain `ray start --block`); nothing to do if it
+    already runs so."""
+    if (host in cluster.supervised) == supervised:
         return
     address = cluster.address(host)
     cluster.kill_host(host)
     wait_until(lambda: address not in _alive(cluster), 60, f"{host}'s killed node was never declared dead")
-    cluster.start_worker(host, supervised=True)
-    wait_until(lambda: address in _alive(cluster), 120, f"{host}'s supervised node never joined")
+    cluster.start_worker(host, supervised=supervised)
+    wait_until(lambda: address in _alive(cluster), 120, f"{host}'s node never joined")
 
 
 def wait_until(done, timeout: float, what: str) -> float:
@@ -521,17 +523,6 @@ def test_sixteen_learners_a_server_cut_off_are_held_and_move_back_when_its_node_
     print("\nFIGURES " + json.dumps(figures))
 
 
-def unsupervised(cluster, host: str) -> None:
-    """``host``'s node as `netns_cluster.py up` starts it by default: plain `ray start --block`."""
-    if host not in cluster.supervised:
-        return
-    address = cluster.address(host)
-    cluster.kill_host(host)
-    wait_until(lambda: address not in _alive(cluster), 60, f"{host}'s killed node was never declared dead")
-    cluster.start_worker(host, supervised=False)
-    wait_until(lambda: address in _alive(cluster), 120, f"{host}'s node never joined")
-
-
 @pytest.mark.slow
 def test_the_documented_node_loss_recipe_finishes_and_says_each_event_in_one_line(cluster):
     """docs/cluster.md §7 as a user follows it (it hung before): w2's node unsupervised, `ray job
@@ -541,7 +532,7 @@ def test_the_documented_node_loss_recipe_finishes_and_says_each_event_in_one_lin
     whole request); its log says the node's loss in one line and holds no stack trace. Prints
     the figures docs/cluster.md quotes."""
     steps = 60
-    unsupervised(cluster, "w2")
+    supervise(cluster, "w2", supervised=False)
     try:
         uri = f"sqlite:///{cluster.root / 'recipe.db'}"
         env_json = json.dumps({"env_vars": {"GROOVE_HOME": str(cluster.root / "home-recipe")}})
